@@ -1,0 +1,151 @@
+"""The geometric branch: local point-cloud regions and their PointNet features (method.md §2b).
+
+Pipeline for one observation (all batched, no Python loop over the batch):
+
+1. flatten the XYZ images of all cameras, mark invalid points (non-finite, or outside the
+   workspace box) and draw ``N'`` valid points uniformly at random (with repeats only when a
+   cloud has fewer than ``N'`` valid points);
+2. farthest point sampling picks ``K = N' / stride`` region centers;
+3. each center groups its ``M`` nearest neighbours, as offsets from the center;
+4. a light two-stage PointNet (shared MLP, max-pool, concat of the pooled feature, shared
+   MLP, max-pool — Point-BERT's mini-PointNet) turns each group into ``f_k`` in R^{d_g}.
+
+The PointNet also serves the ``patch_grid`` ablation (fixed 8×8 pixel windows instead of
+FPS + kNN groups), which is why it accepts a validity mask over group members.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from patchalign.geometry import farthest_point_sample, gather, k_nearest, random_valid_subset
+
+
+def masked_max(x: torch.Tensor, mask: torch.Tensor | None, dim: int) -> torch.Tensor:
+    """Max over ``dim`` of ``x (..., M, D)`` ignoring members where ``mask (..., M)`` is False.
+
+    A group with no valid member gets zeros (its token is masked downstream anyway).
+    """
+    if mask is None:
+        return x.amax(dim=dim)
+    filled = x.masked_fill(~mask.unsqueeze(-1), float("-inf"))
+    out = filled.amax(dim=dim)
+    return torch.where(torch.isfinite(out), out, torch.zeros_like(out))
+
+
+class MiniPointNet(nn.Module):
+    """Two-stage mini-PointNet: ``offsets (B, G, M, 3)`` [+ ``mask (B, G, M)``] -> ``(B, G, d_g)``.
+
+    The second stage's input is [pooled stage-1 feature, per-point stage-1 feature]; its first
+    linear map is split into a per-group and a per-point part so the pooled feature is not
+    copied to every point (same function, a fraction of the memory traffic).
+    """
+
+    def __init__(self, out_dim: int, hidden_dim: int = 64):
+        super().__init__()
+        self.stage1 = nn.Sequential(nn.Linear(3, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
+        self.stage2_group = nn.Linear(hidden_dim, 2 * hidden_dim, bias=False)
+        self.stage2_point = nn.Linear(hidden_dim, 2 * hidden_dim)
+        self.stage2 = nn.Sequential(nn.LayerNorm(2 * hidden_dim), nn.GELU(), nn.Linear(2 * hidden_dim, out_dim))
+
+    def forward(self, offsets: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        h = self.stage1(offsets)  # (B, G, M, h)
+        pooled = masked_max(h, mask, dim=-2)  # (B, G, h)
+        h = self.stage2_point(h) + self.stage2_group(pooled).unsqueeze(-2)
+        return masked_max(self.stage2(h), mask, dim=-2)
+
+
+def flatten_cameras(images: torch.Tensor) -> torch.Tensor:
+    """``(B, ncam, D, H, W)`` -> ``(B, ncam*H*W, D)`` (camera-major, then row-major pixels)."""
+    b, d = images.shape[0], images.shape[2]
+    return images.permute(0, 1, 3, 4, 2).reshape(b, -1, d)
+
+
+@dataclass
+class PointRegions:
+    """Output of :class:`RegionEncoder` (positions normalised to the workspace box).
+
+    Attributes:
+        features: ``(B, K, d_g)`` region features f_k.
+        centers: ``(B, K, 3)`` region centers c_k.
+        points: ``(B, N', 3)`` the downsampled cloud.
+        groups: ``(B, K, M)`` indices into ``points`` of each region's members.
+    """
+
+    features: torch.Tensor
+    centers: torch.Tensor
+    points: torch.Tensor
+    groups: torch.Tensor
+
+
+class RegionEncoder(nn.Module):
+    """Normalised cloud ``(B, N, 3)`` + validity ``(B, N)`` -> :class:`PointRegions`."""
+
+    def __init__(self, *, num_points: int, num_regions: int, region_size: int, out_dim: int,
+                 offset_scale: float, hidden_dim: int = 64):
+        super().__init__()
+        self.num_points = num_points
+        self.num_regions = num_regions
+        self.region_size = region_size
+        self.offset_scale = offset_scale
+        self.pointnet = MiniPointNet(out_dim, hidden_dim)
+
+    def group(self, xyz: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The parameter-free part: ``points (B, N', 3)``, ``centers (B, K, 3)``, ``groups (B, K, M)``."""
+        with torch.no_grad():
+            xyz = xyz.float()
+            # Training draws a fresh random subset each time (an augmentation); evaluation uses a
+            # fixed draw so a prediction is a deterministic function of the observation.
+            generator = None
+            if not self.training:
+                generator = torch.Generator(device=xyz.device).manual_seed(0)
+            keep = random_valid_subset(valid, self.num_points, generator=generator)
+            points = gather(xyz, keep)
+            centers_idx = farthest_point_sample(points, self.num_regions)
+            centers = gather(points, centers_idx)
+            groups = k_nearest(centers, points, self.region_size)
+        return points, centers, groups
+
+    def forward(self, xyz: torch.Tensor, valid: torch.Tensor) -> PointRegions:
+        points, centers, groups = self.group(xyz, valid)
+        offsets = (gather(points, groups) - centers.unsqueeze(-2)) * self.offset_scale
+        features = self.pointnet(offsets)
+        return PointRegions(features=features, centers=centers, points=points, groups=groups)
+
+
+def window_groups(pcd_norm: torch.Tensor, valid: torch.Tensor, stride: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fixed pixel windows of the ``patch_grid`` ablation (paper Ex0).
+
+    Args:
+        pcd_norm: ``(B, ncam, 3, H, W)`` normalised xyz.
+        valid: ``(B, ncam, H, W)`` validity.
+        stride: window side in pixels (the patch stride, 8).
+
+    Returns:
+        ``members (B, ncam*h*w, stride*stride, 3)`` the window's points and
+        ``mask (B, ncam*h*w, stride*stride)``; windows ordered like the patch tokens
+        (camera-major, then row-major patches), members row-major inside the window.
+    """
+    b, ncam, _, height, width = pcd_norm.shape
+    h, w = height // stride, width // stride
+    x = pcd_norm.reshape(b, ncam, 3, h, stride, w, stride).permute(0, 1, 3, 5, 4, 6, 2)
+    m = valid.reshape(b, ncam, h, stride, w, stride).permute(0, 1, 2, 4, 3, 5)
+    return x.reshape(b, ncam * h * w, stride * stride, 3), m.reshape(b, ncam * h * w, stride * stride)
+
+
+def window_offsets(members: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Offsets of window members from their valid mean ``(B, P, S, 3)`` and that mean ``(B, P, 3)``."""
+    weights = mask.unsqueeze(-1).to(members.dtype)
+    safe = torch.where(mask.unsqueeze(-1), members, torch.zeros_like(members))
+    mean = safe.sum(dim=-2) / weights.sum(dim=-2).clamp(min=1)
+    offsets = torch.where(mask.unsqueeze(-1), members - mean.unsqueeze(-2), torch.zeros_like(members))
+    return offsets, mean
+
+
+__all__ = [
+    "MiniPointNet", "PointRegions", "RegionEncoder", "flatten_cameras", "masked_max",
+    "window_groups", "window_offsets",
+]

@@ -1,0 +1,120 @@
+"""The semantic branch: frozen CLIP ResNet-50 and one feature-pyramid level (method.md §2a).
+
+3D Diffuser Actor feeds CLIP's stem and layers 1–4 into a feature pyramid network and uses
+only the stride-8 output. A full FPN computes all five outputs; the finer ones are wasted
+(the 3×3 conv at 128×128 alone is ~0.24 s per batch of 8 on this CPU). The stride-s output of
+an FPN only depends on the levels at stride >= s, so :class:`SingleLevelPyramid` computes
+exactly torchvision's ``FeaturePyramidNetwork`` output at that level (a test checks it) and
+nothing else.
+
+The backbone is frozen and kept in eval mode whatever ``.train()`` says (3DDA left its
+BatchNorms in train mode); its forward runs without autograd. Its outputs (layers 2–4) are
+what the frozen-feature cache stores.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from patchalign.encoders.clip_weights import CLIP_MEAN, CLIP_STD
+
+# Channels and strides of open_clip's ModifiedResNet (RN50) outputs.
+RN50_LEVELS = {"layer2": (512, 8), "layer3": (1024, 16), "layer4": (2048, 32)}
+
+
+def levels_for_stride(stride: int) -> list[str]:
+    """Backbone levels whose features the pyramid output at ``stride`` depends on (finest first)."""
+    return [name for name, (_, s) in RN50_LEVELS.items() if s >= stride]
+
+
+class FrozenCLIPResNet(nn.Module):
+    """CLIP's ModifiedResNet trunk without its attention pool, frozen, always in eval mode.
+
+    Input ``(N, 3, H, W)`` float in [0, 1]; output a dict ``{level: (N, C_l, H/s_l, W/s_l)}``
+    for the requested levels.
+    """
+
+    def __init__(self, visual: nn.Module, levels: list[str]):
+        super().__init__()
+        self.levels = list(levels)
+        deepest = max(int(name[-1]) for name in self.levels)
+        self.stem = nn.ModuleList([
+            visual.conv1, visual.bn1, visual.act1, visual.conv2, visual.bn2, visual.act2,
+            visual.conv3, visual.bn3, visual.act3, visual.avgpool,
+        ])
+        # Layers past the deepest one needed are dropped (never part of the forward pass).
+        self.layers = nn.ModuleDict({f"layer{i}": getattr(visual, f"layer{i}") for i in range(1, deepest + 1)})
+        self.register_buffer("mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(CLIP_STD).view(1, 3, 1, 1), persistent=False)
+        for param in self.parameters():
+            param.requires_grad_(False)
+        super().train(False)
+
+    def train(self, mode: bool = True) -> "FrozenCLIPResNet":
+        # Frozen means frozen: BatchNorm statistics must never update.
+        return super().train(False)
+
+    @torch.no_grad()
+    def forward(self, rgb: torch.Tensor) -> dict[str, torch.Tensor]:
+        x = (rgb - self.mean) / self.std
+        for module in self.stem:
+            x = module(x)
+        out = {}
+        for name, layer in self.layers.items():
+            x = layer(x)
+            if name in self.levels:
+                out[name] = x
+        return out
+
+
+class SingleLevelPyramid(nn.Module):
+    """The top-down feature pyramid evaluated at one output level only (trainable).
+
+    Same parameters and result as torchvision's ``FeaturePyramidNetwork`` at that level:
+    1×1 lateral convs to C, nearest-neighbour upsampling and addition from coarse to fine,
+    then a 3×3 conv on the finest level.
+    """
+
+    def __init__(self, in_channels: list[int], out_channels: int):
+        super().__init__()
+        self.lateral = nn.ModuleList([nn.Conv2d(c, out_channels, 1) for c in in_channels])
+        self.output = nn.Conv2d(out_channels, out_channels, 3, padding=1)
+        for module in [*self.lateral, self.output]:
+            nn.init.kaiming_uniform_(module.weight, a=1)
+            nn.init.zeros_(module.bias)
+
+    def forward(self, features: list[torch.Tensor]) -> torch.Tensor:
+        """``features`` finest first; returns ``(N, C, h, w)`` at the finest one's resolution."""
+        top = self.lateral[-1](features[-1])
+        for lateral, feat in zip(reversed(self.lateral[:-1]), reversed(features[:-1])):
+            top = lateral(feat) + F.interpolate(top, size=feat.shape[-2:], mode="nearest")
+        return self.output(top)
+
+
+class VisionEncoder(nn.Module):
+    """RGB ``(N, 3, H, W)`` in [0, 1] -> patch features ``(N, C, H/stride, W/stride)``."""
+
+    def __init__(self, visual: nn.Module, *, stride: int, out_channels: int):
+        super().__init__()
+        self.levels = levels_for_stride(stride)
+        self.backbone = FrozenCLIPResNet(visual, self.levels)
+        self.pyramid = SingleLevelPyramid([RN50_LEVELS[n][0] for n in self.levels], out_channels)
+
+    def backbone_features(self, rgb: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The frozen part's output (what the feature cache stores)."""
+        return self.backbone(rgb)
+
+    def forward(
+        self, rgb: torch.Tensor | None = None, backbone_features: dict[str, torch.Tensor] | None = None
+    ) -> torch.Tensor:
+        if backbone_features is None:
+            if rgb is None:
+                raise ValueError("VisionEncoder needs rgb or precomputed backbone_features")
+            backbone_features = self.backbone(rgb)
+        missing = [n for n in self.levels if n not in backbone_features]
+        if missing:
+            raise ValueError(f"backbone_features lacks levels {missing} (has {sorted(backbone_features)})")
+        feats = [backbone_features[n].to(self.pyramid.output.weight.dtype) for n in self.levels]
+        return self.pyramid(feats)

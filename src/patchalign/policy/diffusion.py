@@ -1,0 +1,52 @@
+"""Two DDPM noise schedules for a trajectory of poses (method.md §4).
+
+Positions and 6D rotations are noised with separate schedules (position ``scaled_linear``,
+rotation ``squaredcos_cap_v2`` by default) but one shared time step per sample; the model
+predicts the noise (epsilon). Inference runs the full DDPM chain, or DDIM with fewer steps
+(built from the same betas, so it samples the model the DDPM chain was trained for).
+The schedulers are diffusers'.
+"""
+
+from __future__ import annotations
+
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler
+
+from patchalign.policy.configuration import PolicyConfig
+
+
+class TrajectoryDiffusion:
+    """Forward noising for training and fresh samplers for inference."""
+
+    def __init__(self, config: PolicyConfig):
+        self.num_train_timesteps = config.num_train_timesteps
+        common = dict(num_train_timesteps=config.num_train_timesteps, prediction_type="epsilon", clip_sample=True)
+        self.position = DDPMScheduler(beta_schedule=config.position_schedule, **common)
+        self.rotation = DDPMScheduler(beta_schedule=config.rotation_schedule, **common)
+
+    def sample_timesteps(self, batch: int, device: torch.device, generator: torch.Generator | None = None) -> torch.Tensor:
+        return torch.randint(0, self.num_train_timesteps, (batch,), device=device, generator=generator)
+
+    def add_noise(
+        self, position: torch.Tensor, rotation: torch.Tensor, noise_position: torch.Tensor,
+        noise_rotation: torch.Tensor, timesteps: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Noisy ``(B, L, 3)`` positions and ``(B, L, 6)`` rotations at ``timesteps (B,)``."""
+        return (
+            self.position.add_noise(position, noise_position, timesteps),
+            self.rotation.add_noise(rotation, noise_rotation, timesteps),
+        )
+
+    def samplers(self, kind: str, steps: int) -> tuple[DDPMScheduler | DDIMScheduler, DDPMScheduler | DDIMScheduler]:
+        """A (position, rotation) pair of schedulers with ``steps`` inference steps set."""
+        if kind == "ddpm":
+            pair = (DDPMScheduler.from_config(self.position.config), DDPMScheduler.from_config(self.rotation.config))
+        elif kind == "ddim":
+            pair = (DDIMScheduler.from_config(self.position.config), DDIMScheduler.from_config(self.rotation.config))
+        else:
+            raise ValueError(f"unknown sampler {kind!r}; expected 'ddpm' or 'ddim'")
+        if not 1 <= steps <= self.num_train_timesteps:
+            raise ValueError(f"inference steps must be in [1, {self.num_train_timesteps}], got {steps}")
+        for scheduler in pair:
+            scheduler.set_timesteps(steps)
+        return pair

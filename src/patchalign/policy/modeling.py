@@ -1,0 +1,304 @@
+"""PatchAlignPolicy: the public policy class (paper Fig. 1).
+
+    policy = PatchAlignPolicy(PolicyConfig(fusion="patchalign", backbone_weights="random"))
+    loss = policy.compute_loss(batch)      # scalar
+    act = policy.predict_action(batch)     # (B, L, 8): xyz, quaternion xyzw, openness in [0, 1]
+    policy.save_pretrained(d); PatchAlignPolicy.from_pretrained(d)
+
+One observation is encoded once per call (:meth:`encode`): CLIP patch features, patch
+positions, point regions and fusion (:mod:`patchalign.fusion`), language, then the
+observation-only part of the action expert. The diffusion chain then only re-runs the
+denoiser. Positions are normalised per axis to [-1, 1] inside the workspace box everywhere
+inside the model; points outside the box or with NaN/inf coordinates are invalid and are
+masked out of every stage.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from patchalign.encoders.clip_weights import fingerprint, is_random, load_clip
+from patchalign.encoders.language import build_language_encoder
+from patchalign.encoders.vision import VisionEncoder
+from patchalign.fusion import SceneFusion, SceneTokens, patch_positions
+from patchalign.geometry import matrix_to_rotation_6d, quaternion_to_matrix, rotation_6d_to_quaternion
+from patchalign.policy.batch import validate_batch
+from patchalign.policy.configuration import PolicyConfig
+from patchalign.policy.diffusion import TrajectoryDiffusion
+from patchalign.policy.expert import ActionExpert, ExpertContext
+
+log = logging.getLogger(__name__)
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+FORMAT = "patchalign-policy"
+FORMAT_VERSION = 1
+# Frozen sub-modules: never trained, saved only by reference unless asked (or random + asked).
+FROZEN_PREFIXES = ("vision.backbone.", "language.")
+
+
+def pose_to_features(poses: torch.Tensor) -> torch.Tensor:
+    """``(..., 8)`` xyz + quaternion xyzw + openness -> ``(..., 9)`` xyz + 6D rotation."""
+    rot6d = matrix_to_rotation_6d(quaternion_to_matrix(poses[..., 3:7].float(), order="xyzw"))
+    return torch.cat([poses[..., :3].float(), rot6d], dim=-1)
+
+
+class PatchAlignPolicy(nn.Module):
+    """The PatchAlign diffusion policy (and, via ``config.fusion``, its ablations)."""
+
+    def __init__(self, config: PolicyConfig):
+        super().__init__()
+        if not isinstance(config, PolicyConfig):
+            raise TypeError(f"PatchAlignPolicy needs a PolicyConfig, got {type(config).__name__}")
+        self.config = config
+        clip = load_clip(config.backbone_weights, seed=config.backbone_seed, random_init=config.random_backbone_init)
+        self.vision = VisionEncoder(clip.visual, stride=config.patch_stride, out_channels=config.embedding_dim)
+        text_clip = None
+        if config.language_encoder == "clip":
+            text_clip = clip if config.text_weights == config.backbone_weights else load_clip(
+                config.text_weights, seed=config.backbone_seed, random_init=config.random_backbone_init)
+        self.language = build_language_encoder(
+            config.language_encoder, max_tokens=config.max_instruction_tokens, clip_model=text_clip
+        )
+        del clip, text_clip  # the attention pool and unused layers go with it
+        self.fusion = SceneFusion(config)
+        self.expert = ActionExpert(config, self.language.feature_dim)
+        self.diffusion = TrajectoryDiffusion(config)
+        self.register_buffer("workspace_lower", torch.tensor(config.workspace_lower), persistent=False)
+        self.register_buffer("workspace_upper", torch.tensor(config.workspace_upper), persistent=False)
+
+    # --- coordinates --------------------------------------------------------------------
+    def normalize_xyz(self, xyz: torch.Tensor) -> torch.Tensor:
+        """World metres ``(..., 3)`` -> [-1, 1] per axis inside the workspace box."""
+        lo, hi = self.workspace_lower.to(xyz.dtype), self.workspace_upper.to(xyz.dtype)
+        return (xyz - lo) / (hi - lo) * 2 - 1
+
+    def denormalize_xyz(self, xyz: torch.Tensor) -> torch.Tensor:
+        lo, hi = self.workspace_lower.to(xyz.dtype), self.workspace_upper.to(xyz.dtype)
+        return (xyz + 1) / 2 * (hi - lo) + lo
+
+    def _pose_features(self, poses: torch.Tensor) -> torch.Tensor:
+        feats = pose_to_features(poses)
+        return torch.cat([self.normalize_xyz(feats[..., :3]), feats[..., 3:]], dim=-1)
+
+    # --- observation encoding -------------------------------------------------------------
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def encode_scene(self, batch: dict[str, Any]) -> SceneTokens:
+        """Fused scene tokens of a (validated) batch."""
+        rgb, pcd = batch["rgb"], batch["pcd"].float()
+        b, ncam, _, height, width = rgb.shape
+        features = batch.get("backbone_features")
+        if features is not None:
+            features = {k: v.flatten(0, 1) for k, v in features.items()}
+            patch_map = self.vision(backbone_features=features)
+        else:
+            patch_map = self.vision(rgb.flatten(0, 1))
+        patch_map = patch_map.unflatten(0, (b, ncam))  # (B, ncam, C, h, w)
+        patch_features = patch_map.permute(0, 1, 3, 4, 2).flatten(1, 3)  # (B, ncam*h*w, C)
+
+        pcd_norm = self.normalize_xyz(pcd.permute(0, 1, 3, 4, 2)).permute(0, 1, 4, 2, 3)
+        pixel_valid = torch.isfinite(pcd_norm).all(dim=2) & (pcd_norm.abs() <= 1).all(dim=2)
+        empty = (~pixel_valid.flatten(1).any(dim=1)).nonzero().flatten()
+        if len(empty):
+            raise ValueError(
+                f"sample(s) {empty.tolist()} have no valid point in pcd (all NaN/inf or outside the "
+                f"workspace bounds {self.config.workspace_lower}..{self.config.workspace_upper})"
+            )
+        # Invalid pixels are zeroed after masking so no NaN can travel through arithmetic.
+        pcd_norm = torch.where(pixel_valid.unsqueeze(2), pcd_norm, torch.zeros_like(pcd_norm))
+        patch_xyz, patch_valid = patch_positions(pcd_norm, pixel_valid, self.config.patch_stride, self.config.patch_xyz)
+        gripper_xyz = self.normalize_xyz(batch["gripper_history"][:, -1, :3].float())
+        return self.fusion(patch_features, patch_xyz, patch_valid, pcd_norm, pixel_valid, gripper_xyz)
+
+    def encode(self, batch: dict[str, Any]) -> ExpertContext:
+        """Everything the denoiser needs from one observation (computed once per call)."""
+        scene = self.encode_scene(batch)
+        language, language_valid = self.language(list(batch["instruction"]))
+        history = self._pose_features(batch["gripper_history"].float())
+        history = torch.cat([history, batch["gripper_history"][..., 7:8].float()], dim=-1)
+        return self.expert.encode_context(scene, language, language_valid, history)
+
+    # --- targets in the model's coordinates ------------------------------------------------
+    def _target_xyz(self, xyz: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+        if self.config.relative_position:
+            return (xyz - current.unsqueeze(1)) / self.config.relative_extent
+        return self.normalize_xyz(xyz)
+
+    def _scene_xyz(self, model_xyz: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+        """Model-space positions -> normalised scene frame (for rotary attention)."""
+        if self.config.relative_position:
+            return self.normalize_xyz(current.unsqueeze(1) + model_xyz * self.config.relative_extent)
+        return model_xyz
+
+    def _world_xyz(self, model_xyz: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+        if self.config.relative_position:
+            return current.unsqueeze(1) + model_xyz * self.config.relative_extent
+        return self.denormalize_xyz(model_xyz)
+
+    # --- training -------------------------------------------------------------------------
+    def compute_losses(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """Loss terms of one batch: ``loss`` (weighted total), ``position``, ``rotation``, ``openness``."""
+        b = validate_batch(batch, self.config, training=True)
+        cfg = self.config
+        ctx = self.encode(batch)
+        action = batch["action"].float()
+        current = batch["gripper_history"][:, -1, :3].float()
+        target = pose_to_features(action)
+        target_xyz = self._target_xyz(target[..., :3], current)
+        target_rot = target[..., 3:]
+        device = action.device
+        timesteps = self.diffusion.sample_timesteps(b, device)
+        noise_xyz, noise_rot = torch.randn_like(target_xyz), torch.randn_like(target_rot)
+        noisy_xyz, noisy_rot = self.diffusion.add_noise(target_xyz, target_rot, noise_xyz, noise_rot, timesteps)
+        eps_xyz, eps_rot, openness_logit = self.expert.denoise(
+            torch.cat([noisy_xyz, noisy_rot], dim=-1), timesteps, ctx, self._scene_xyz(noisy_xyz, current)
+        )
+        position = F.l1_loss(eps_xyz.float(), noise_xyz)
+        rotation = F.l1_loss(eps_rot.float(), noise_rot)
+        openness = F.binary_cross_entropy_with_logits(openness_logit.float().squeeze(-1), action[..., 7])
+        total = (cfg.position_loss_weight * position + cfg.rotation_loss_weight * rotation
+                 + cfg.openness_loss_weight * openness)
+        return {"loss": total, "position": position, "rotation": rotation, "openness": openness}
+
+    def compute_loss(self, batch: dict[str, Any]) -> torch.Tensor:
+        return self.compute_losses(batch)["loss"]
+
+    def forward(self, batch: dict[str, Any]) -> torch.Tensor:
+        return self.compute_loss(batch)
+
+    # --- inference ------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict_action(
+        self,
+        batch: dict[str, Any],
+        *,
+        sampler: str | None = None,
+        num_inference_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        reuse_context: bool = True,
+    ) -> torch.Tensor:
+        """Sample actions ``(B, L, 8)``: xyz (m, world), unit quaternion xyzw, openness in [0, 1].
+
+        Args:
+            sampler / num_inference_steps: override the config's (``ddpm`` runs the full chain).
+            generator: for reproducible sampling noise.
+            reuse_context: encode the observation once (default). ``False`` re-encodes it at
+                every denoising step (slow; exists to test that reuse changes nothing).
+        """
+        b = validate_batch(batch, self.config, training=False)
+        cfg = self.config
+        kind = sampler or cfg.sampler
+        steps = num_inference_steps or (cfg.inference_steps if kind == cfg.sampler else cfg.num_train_timesteps)
+        if kind == "ddpm" and steps != cfg.num_train_timesteps:
+            raise ValueError("the DDPM sampler runs the full chain; use sampler='ddim' for fewer steps")
+        device = batch["rgb"].device
+        current = batch["gripper_history"][:, -1, :3].float()
+        ctx = self.encode(batch)
+        pos_sched, rot_sched = self.diffusion.samplers(kind, steps)
+        shape = (b, cfg.horizon)
+        xyz = torch.randn(*shape, 3, device=device, generator=generator)
+        rot = torch.randn(*shape, 6, device=device, generator=generator)
+        openness_logit = None
+        for t in pos_sched.timesteps:
+            if not reuse_context:
+                ctx = self.encode(batch)
+            timestep = torch.full((b,), int(t), device=device, dtype=torch.long)
+            eps_xyz, eps_rot, openness_logit = self.expert.denoise(
+                torch.cat([xyz, rot], dim=-1), timestep, ctx, self._scene_xyz(xyz, current)
+            )
+            xyz = pos_sched.step(eps_xyz.float(), t, xyz, generator=generator).prev_sample
+            rot = rot_sched.step(eps_rot.float(), t, rot, generator=generator).prev_sample
+        quaternion = rotation_6d_to_quaternion(rot, order="xyzw")
+        openness = torch.sigmoid(openness_logit.float())
+        return torch.cat([self._world_xyz(xyz, current), quaternion, openness], dim=-1)
+
+    # --- checkpoints ----------------------------------------------------------------------
+    def _frozen_state(self) -> dict[str, torch.Tensor]:
+        return {k: v for k, v in self.state_dict().items() if k.startswith(FROZEN_PREFIXES)}
+
+    def trainable_state_dict(self) -> dict[str, torch.Tensor]:
+        """Everything except the frozen encoders (what a checkpoint must store)."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(FROZEN_PREFIXES)}
+
+    def frozen_fingerprint(self) -> str:
+        return fingerprint(nn.ModuleDict({"backbone": self.vision.backbone, "language": self.language}))
+
+    def save_pretrained(self, directory: str | os.PathLike, *, include_frozen: bool = False) -> Path:
+        """Write ``config.json`` + ``model.safetensors`` into ``directory`` (each file atomically).
+
+        The frozen CLIP/language weights are stored by reference (the config's weights source
+        and a fingerprint) unless ``include_frozen``; a random backbone is regenerated from its
+        seed on load and checked against the fingerprint.
+        """
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        state = self.trainable_state_dict() if not include_frozen else self.state_dict()
+        state = {k: v.detach().cpu().contiguous() for k, v in state.items()}
+        meta = {
+            "format": FORMAT, "version": FORMAT_VERSION, "config": self.config.to_dict(),
+            "frozen_fingerprint": self.frozen_fingerprint(), "includes_frozen": include_frozen,
+        }
+        _atomic_write(directory / WEIGHTS_NAME, lambda p: save_file(state, str(p), metadata={"format": FORMAT}))
+        _atomic_write(directory / CONFIG_NAME, lambda p: Path(p).write_text(json.dumps(meta, indent=2, sort_keys=True)))
+        return directory
+
+    @classmethod
+    def from_pretrained(cls, directory: str | os.PathLike, *, map_location: str | torch.device = "cpu",
+                        **overrides: Any) -> "PatchAlignPolicy":
+        """Load a policy saved by :meth:`save_pretrained`.
+
+        ``overrides`` replace config fields that do not change the weights' meaning (e.g.
+        ``backbone_weights`` when the file moved, ``sampler``, ``num_inference_steps``).
+        """
+        directory = Path(directory)
+        config_path, weights_path = directory / CONFIG_NAME, directory / WEIGHTS_NAME
+        for path in (config_path, weights_path):
+            if not path.is_file():
+                raise FileNotFoundError(f"{path} not found: not a saved PatchAlignPolicy directory")
+        meta = json.loads(config_path.read_text())
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"{config_path} is not a {FORMAT} config (format={meta.get('format')!r})")
+        config = PolicyConfig.from_dict({**meta["config"], **overrides})
+        policy = cls(config)
+        state = load_file(str(weights_path), device=str(map_location))
+        if not meta.get("includes_frozen"):
+            expected_fp = meta.get("frozen_fingerprint")
+            if is_random(config.backbone_weights) and expected_fp and policy.frozen_fingerprint() != expected_fp:
+                raise RuntimeError(
+                    f"the regenerated random backbone of {directory} does not match the one it was "
+                    f"trained with (fingerprint {policy.frozen_fingerprint()} != {expected_fp}); "
+                    f"save with include_frozen=True to carry random frozen weights across versions"
+                )
+            state = {**policy._frozen_state(), **state}
+        missing, unexpected = policy.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise ValueError(
+                f"{weights_path} does not match the model built from its config: missing {missing[:8]}, "
+                f"unexpected {unexpected[:8]}"
+            )
+        return policy.to(map_location)
+
+
+def _atomic_write(path: Path, write) -> None:
+    """Write to a temporary file beside ``path`` and rename it into place."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

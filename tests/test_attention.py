@@ -1,0 +1,48 @@
+"""Relative 3D rotary attention: translation invariance, and positions do matter."""
+
+import torch
+
+from patchalign.policy.attention import Attention, RotaryPositionEncoding3D
+
+
+def _attend(attn, rotary, x, ctx, x_pos, ctx_pos):
+    return attn(x, context=ctx, rotary_x=rotary(x_pos), rotary_context=rotary(ctx_pos))
+
+
+def test_cross_attention_is_translation_invariant():
+    torch.manual_seed(0)
+    dim, heads = 120, 8  # the paper's C and heads: 15 channels per head
+    attn = Attention(dim, heads, qk_head_dim=18, cross=True).double()
+    rotary = RotaryPositionEncoding3D(18, scale=10.0)
+    x, ctx = torch.randn(2, 5, dim).double(), torch.randn(2, 40, dim).double()
+    x_pos, ctx_pos = torch.rand(2, 5, 3).double() * 2 - 1, torch.rand(2, 40, 3).double() * 2 - 1
+    offset = torch.tensor([0.37, -0.81, 0.55]).double()
+    a = _attend(attn, rotary, x, ctx, x_pos, ctx_pos)
+    b = _attend(attn, rotary, x, ctx, x_pos + offset, ctx_pos + offset)
+    assert torch.allclose(a, b, atol=1e-9)
+    # control: moving only the context changes the output, so positions are really used
+    c = _attend(attn, rotary, x, ctx, x_pos, ctx_pos + offset)
+    assert (a - c).abs().max() > 1e-3
+
+
+def test_self_attention_is_translation_invariant():
+    torch.manual_seed(1)
+    attn = Attention(48, 4, qk_head_dim=12, cross=False).double()
+    rotary = RotaryPositionEncoding3D(12, scale=10.0)
+    x, pos = torch.randn(3, 30, 48).double(), torch.rand(3, 30, 3).double()
+    out = attn(x, rotary_x=rotary(pos))
+    shifted = attn(x, rotary_x=rotary(pos + torch.tensor([5.0, -2.0, 1.5]).double()))
+    assert torch.allclose(out, shifted, atol=1e-9)
+    scaled = attn(x, rotary_x=rotary(pos * 2))
+    assert (out - scaled).abs().max() > 1e-3
+
+
+def test_key_mask_removes_tokens():
+    torch.manual_seed(2)
+    attn = Attention(48, 4, qk_head_dim=12, cross=True)
+    x, ctx = torch.randn(1, 3, 48), torch.randn(1, 10, 48)
+    valid = torch.ones(1, 10, dtype=torch.bool)
+    valid[0, 6:] = False
+    garbage = ctx.clone()
+    garbage[0, 6:] = 1e3
+    assert torch.allclose(attn(x, context=ctx, key_valid=valid), attn(x, context=garbage, key_valid=valid), atol=1e-5)

@@ -1,0 +1,90 @@
+"""Fusion: nearest-center concatenation, fixed 8×8 windows, patch positions that ignore holes."""
+
+import torch
+
+from conftest import make_batch, tiny_config
+from patchalign.encoders.regions import window_groups
+from patchalign.fusion import SceneFusion, assign_patches_to_regions, patch_positions
+
+
+def test_assignment_is_the_truly_nearest_center():
+    g = torch.Generator().manual_seed(0)
+    patch_xyz = torch.rand(3, 50, 3, generator=g) * 2 - 1
+    centers = torch.rand(3, 17, 3, generator=g) * 2 - 1
+    got = assign_patches_to_regions(patch_xyz, centers)
+    brute = torch.stack([
+        torch.tensor([min(range(17), key=lambda k: float(((p - centers[b, k]) ** 2).sum())) for p in patch_xyz[b]])
+        for b in range(3)
+    ])
+    assert torch.equal(got, brute)
+
+
+def test_hand_built_scene_each_patch_gets_its_nearest_region_feature():
+    """Two clusters of points far apart; patches on each cluster take that cluster's feature."""
+    cfg = tiny_config(fusion="patchalign", num_points=64, region_stride=32, region_size=8)  # K = 2 regions
+    fusion = SceneFusion(cfg).eval()
+    size = cfg.image_size
+    pcd = torch.zeros(1, 1, 3, size, size)
+    left = torch.arange(size) < size // 2
+    pcd[0, 0, 0] = torch.where(left, -0.5, 0.5)[None, :].expand(size, size)  # x: two walls
+    pcd[0, 0, 1] = torch.linspace(-0.05, 0.05, size)[:, None]
+    valid = torch.ones(1, 1, size, size, dtype=torch.bool)
+    patch_xyz, patch_valid = patch_positions(pcd, valid, cfg.patch_stride)
+    feats = torch.randn(1, patch_xyz.shape[1], cfg.embedding_dim)
+    out = fusion(feats, patch_xyz, patch_valid, pcd, valid, torch.zeros(1, 3))
+    centers = out.regions.centers[0]
+    assert {round(float(x), 2) for x in centers[:, 0]} == {-0.5, 0.5}
+    side_of_patch = (patch_xyz[0, :, 0] > 0).long()
+    side_of_region = (centers[out.patch_region[0], 0] > 0).long()
+    assert torch.equal(side_of_patch, side_of_region)
+    # the token really is project([F_ij || f_k*])
+    matched = out.regions.features[0, out.patch_region[0]]
+    expected = fusion.project(torch.cat([feats[0], matched], -1))
+    assert torch.allclose(out.tokens[0], expected, atol=1e-6)
+
+
+def test_patch_grid_groups_exactly_the_8x8_windows():
+    size, stride = 32, 8
+    v, u = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+    pcd = torch.stack([u.float(), v.float(), torch.zeros(size, size)])[None, None]  # xyz encodes (u, v)
+    valid = torch.ones(1, 1, size, size, dtype=torch.bool)
+    members, mask = window_groups(pcd, valid, stride)
+    assert members.shape == (1, (size // stride) ** 2, stride * stride, 3) and mask.all()
+    for patch in range(members.shape[1]):
+        row, col = divmod(patch, size // stride)
+        us, vs = members[0, patch, :, 0], members[0, patch, :, 1]
+        assert set(us.long().tolist()) == set(range(col * stride, (col + 1) * stride))
+        assert set(vs.long().tolist()) == set(range(row * stride, (row + 1) * stride))
+
+
+def test_patch_positions_ignore_invalid_pixels():
+    size, stride = 16, 8
+    pcd = torch.rand(1, 1, 3, size, size)
+    valid = torch.ones(1, 1, size, size, dtype=torch.bool)
+    valid[0, 0, :8, :8] = False  # patch 0: no valid pixel at all
+    valid[0, 0, 0:4, 8:16] = False  # patch 1: half of it is a hole
+    pcd = torch.where(valid.unsqueeze(2), pcd, torch.full_like(pcd, float("nan")))
+    xyz, ok = patch_positions(torch.nan_to_num(pcd, nan=1e6), valid, stride)
+    assert ok.tolist() == [[False, True, True, True]]
+    assert torch.isfinite(xyz).all() and torch.equal(xyz[0, 0], torch.zeros(3))
+    expected = pcd[0, 0, :, 4:8, 8:16].reshape(3, -1).mean(-1)
+    assert torch.allclose(xyz[0, 1], expected, atol=1e-6)
+
+
+def test_invalid_points_cannot_leak_into_any_variant_output():
+    """Whatever value sits in an invalid pixel (NaN, inf, far outside the workspace), the
+    loss is bit-identical: invalid points are never sampled, grouped or averaged."""
+    for fusion in ("patchalign", "patch_grid", "global_token", "global_injection", "baseline"):
+        from patchalign import PatchAlignPolicy
+
+        cfg = tiny_config(fusion=fusion)
+        torch.manual_seed(0)
+        policy = PatchAlignPolicy(cfg).eval()
+        batch = make_batch(cfg, 2, seed=1)
+        holes = ~torch.isfinite(batch["pcd"]).all(dim=2, keepdim=True).expand_as(batch["pcd"])
+        losses = []
+        for fill in (float("nan"), float("inf"), 1e4, -7.0):
+            b = dict(batch, pcd=batch["pcd"].masked_fill(holes, fill))
+            torch.manual_seed(123)
+            losses.append(policy.compute_loss(b).item())
+        assert len(set(losses)) == 1, (fusion, losses)

@@ -1,0 +1,148 @@
+"""The policy end to end on tiny configs: every variant trains, predicts, saves and loads."""
+
+import pytest
+import torch
+
+from conftest import make_batch, tiny_config
+from patchalign import FUSION_VARIANTS, PatchAlignPolicy, PolicyConfig
+from patchalign.geometry import quaternion_to_matrix
+
+
+@pytest.mark.parametrize("fusion", FUSION_VARIANTS)
+def test_every_variant_trains_and_predicts(fusion):
+    cfg = tiny_config(fusion=fusion, horizon=2)
+    torch.manual_seed(0)
+    policy = PatchAlignPolicy(cfg)
+    policy.train()
+    assert not policy.vision.backbone.training and not policy.language.training
+    frozen = [p for n, p in policy.named_parameters() if n.startswith(("vision.backbone.", "language."))]
+    assert frozen and not any(p.requires_grad for p in frozen)
+    bn_before = {k: v.clone() for k, v in policy.vision.backbone.state_dict().items() if "running" in k}
+
+    optimizer = torch.optim.SGD(policy.trainable_parameters(), lr=1e-2)
+    for _ in range(2):  # AdaLN modulations start at zero: the 2nd step's gradients reach everything
+        optimizer.zero_grad()
+        loss = policy.compute_loss(make_batch(cfg, 2))
+        assert loss.dim() == 0 and torch.isfinite(loss)
+        loss.backward()
+        optimizer.step()
+    unreached = [n for n, p in policy.named_parameters()
+                 if p.requires_grad and (p.grad is None or not p.grad.abs().sum() > 0)]
+    assert not unreached, unreached
+    assert all(p.grad is None for p in frozen)
+    for k, v in policy.vision.backbone.state_dict().items():
+        if k in bn_before:
+            assert torch.equal(v, bn_before[k]), f"frozen BatchNorm statistic {k} changed"
+
+    action = policy.eval().predict_action(make_batch(cfg, 3, with_action=False))
+    assert action.shape == (3, 2, 8) and torch.isfinite(action).all()
+    assert torch.allclose(action[..., 3:7].norm(dim=-1), torch.ones(3, 2), atol=1e-5)
+    assert ((action[..., 7] >= 0) & (action[..., 7] <= 1)).all()
+
+
+def test_save_load_round_trip_reproduces_predictions(tmp_path):
+    cfg = tiny_config(fusion="patchalign")
+    torch.manual_seed(3)
+    policy = PatchAlignPolicy(cfg).eval()
+    batch = make_batch(cfg, 2, with_action=False)
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = PatchAlignPolicy.from_pretrained(tmp_path / "ckpt").eval()
+    a = policy.predict_action(batch, generator=torch.Generator().manual_seed(7))
+    b = loaded.predict_action(batch, generator=torch.Generator().manual_seed(7))
+    assert torch.equal(a, b)
+    saved = (tmp_path / "ckpt" / "model.safetensors").stat().st_size
+    assert saved < 20e6, "the frozen CLIP weights must not be stored in model.safetensors by default"
+
+
+def test_reused_scene_encoding_equals_recomputing_every_step():
+    cfg = tiny_config(fusion="patchalign", horizon=3)
+    torch.manual_seed(4)
+    policy = PatchAlignPolicy(cfg).eval()
+    batch = make_batch(cfg, 2, with_action=False)
+    once = policy.predict_action(batch, generator=torch.Generator().manual_seed(1))
+    every = policy.predict_action(batch, generator=torch.Generator().manual_seed(1), reuse_context=False)
+    assert torch.equal(once, every)
+
+
+def test_ddim_with_few_steps_runs_and_ddpm_refuses_skipping():
+    cfg = tiny_config(sampler="ddim", num_inference_steps=3)
+    policy = PatchAlignPolicy(cfg).eval()
+    batch = make_batch(cfg, 1, with_action=False)
+    assert policy.predict_action(batch).shape == (1, 1, 8)
+    with pytest.raises(ValueError, match="full chain"):
+        policy.predict_action(batch, sampler="ddpm", num_inference_steps=3)
+    with pytest.raises(ValueError, match="ddim"):
+        PolicyConfig(sampler="ddpm", num_inference_steps=10)
+
+
+def test_relative_position_mode_outputs_absolute_positions():
+    cfg = tiny_config(relative_position=True, horizon=2)
+    policy = PatchAlignPolicy(cfg).eval()
+    batch = make_batch(cfg, 2, with_action=False)
+    action = policy.predict_action(batch)
+    offset = action[..., :3] - batch["gripper_history"][:, -1:, :3]
+    assert offset.abs().max() <= cfg.relative_extent + 1e-5  # DDPM clips to [-1, 1] of the extent
+
+
+@pytest.mark.parametrize(
+    "change, error, match",
+    [
+        (dict(fusion="patch_align"), ValueError, "unknown fusion"),
+        (dict(image_size=100), ValueError, "multiple of patch_stride"),
+        (dict(embedding_dim=50), ValueError, "divisible by num_heads"),
+        (dict(workspace_lower=(1, 0, 0), workspace_upper=(0, 1, 1)), ValueError, "below"),
+        (dict(language_encoder="bert"), ValueError, "language_encoder"),
+        (dict(num_points=0), ValueError, "positive"),
+    ],
+)
+def test_bad_config_values_are_rejected(change, error, match):
+    with pytest.raises(error, match=match):
+        PolicyConfig(**change)
+
+
+@pytest.fixture(scope="module")
+def small_policy():
+    return PatchAlignPolicy(tiny_config()).eval()
+
+
+def _broken(batch, key, value):
+    out = dict(batch)
+    out[key] = value
+    return out
+
+
+def test_bad_batches_are_refused_with_a_clear_message(small_policy):
+    cfg = small_policy.config
+    good = make_batch(cfg, 2)
+    cases = [
+        (_broken(good, "rgb", (good["rgb"] * 255).to(torch.uint8)), TypeError, "divide by 255"),
+        (_broken(good, "rgb", good["rgb"][..., :32]), ValueError, "rgb"),
+        (_broken(good, "pcd", good["pcd"][:, :, :, :32]), ValueError, "pcd"),
+        (_broken(good, "instruction", ["only one"]), ValueError, "instruction"),
+        (_broken(good, "gripper_history", good["gripper_history"][:, :2]), ValueError, "gripper_history"),
+        (_broken(good, "action", torch.cat([good["action"][..., :3], good["action"][..., 3:7] * 2,
+                                             good["action"][..., 7:]], -1)), ValueError, "quaternion"),
+        (_broken(good, "gripper_history", good["gripper_history"].clone().fill_(float("nan"))), ValueError, "NaN"),
+        (_broken(good, "pcd", torch.full_like(good["pcd"], float("nan"))), ValueError, r"sample\(s\) \[0, 1\]"),
+        (_broken(good, "pcd", good["pcd"] + 100.0), ValueError, "no valid point"),
+    ]
+    for batch, error, match in cases:
+        with pytest.raises(error, match=match):
+            small_policy.compute_loss(batch)
+    no_action = {k: v for k, v in good.items() if k != "action"}
+    with pytest.raises(KeyError, match="action"):
+        small_policy.compute_loss(no_action)
+
+
+def test_wrong_quaternion_order_changes_the_target():
+    """The same four numbers read as xyzw and as wxyz are different rotations: the policy's
+    targets depend on the documented order (a guard against 3DDA's xyzw/wxyz mix-up)."""
+    q = torch.tensor([0.0, 0.0, 0.7071068, 0.7071068])  # 90° about z in xyzw
+    assert not torch.allclose(quaternion_to_matrix(q, order="xyzw"), quaternion_to_matrix(q, order="wxyz"))
+
+
+def test_missing_weights_file_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        PatchAlignPolicy(tiny_config(backbone_weights=str(tmp_path / "nope.pt")))
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        PatchAlignPolicy.from_pretrained(tmp_path)
