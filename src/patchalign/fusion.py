@@ -132,6 +132,7 @@ class SceneFusion(nn.Module):
         pcd: torch.Tensor,
         pixel_valid: torch.Tensor,
         gripper_xyz: torch.Tensor,
+        generators: list[torch.Generator] | None = None,
     ) -> SceneTokens:
         """
         Args:
@@ -139,6 +140,7 @@ class SceneFusion(nn.Module):
             patch_xyz / patch_valid: ``(B, P, 3)`` / ``(B, P)`` from :func:`patch_positions`.
             pcd: ``(B, ncam, 3, H, W)`` normalised xyz; pixel_valid ``(B, ncam, H, W)``.
             gripper_xyz: ``(B, 3)`` normalised current end-effector position.
+            generators: optional per-sample RNGs for the random point subset.
         """
         if self.variant == "baseline":
             return SceneTokens(patch_features, patch_xyz, patch_valid)
@@ -151,7 +153,7 @@ class SceneFusion(nn.Module):
             return SceneTokens(tokens, patch_xyz, patch_valid)
 
         points = flatten_cameras(pcd)
-        regions = self.regions(points, flatten_cameras(pixel_valid.unsqueeze(2)).squeeze(-1))
+        regions = self.regions(points, flatten_cameras(pixel_valid.unsqueeze(2)).squeeze(-1), generators)
 
         if self.variant == "patchalign":
             nearest = assign_patches_to_regions(patch_xyz, regions.centers)

@@ -93,24 +93,38 @@ class RegionEncoder(nn.Module):
         self.offset_scale = offset_scale
         self.pointnet = MiniPointNet(out_dim, hidden_dim)
 
-    def group(self, xyz: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The parameter-free part: ``points (B, N', 3)``, ``centers (B, K, 3)``, ``groups (B, K, M)``."""
+    def group(
+        self, xyz: torch.Tensor, valid: torch.Tensor, generators: list[torch.Generator] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The parameter-free part: ``points (B, N', 3)``, ``centers (B, K, 3)``, ``groups (B, K, M)``.
+
+        ``generators`` (one per sample) make the random subset a function of each sample's own
+        seed, independent of batch composition (what exact DDP equivalence needs).
+        """
         with torch.no_grad():
             xyz = xyz.float()
-            # Training draws a fresh random subset each time (an augmentation); evaluation uses a
-            # fixed draw so a prediction is a deterministic function of the observation.
-            generator = None
-            if not self.training:
-                generator = torch.Generator(device=xyz.device).manual_seed(0)
-            keep = random_valid_subset(valid, self.num_points, generator=generator)
+            if generators is not None:
+                keep = torch.cat([
+                    random_valid_subset(valid[i : i + 1], self.num_points, generator=g)
+                    for i, g in enumerate(generators)
+                ])
+            else:
+                # Training draws a fresh random subset each time (an augmentation); evaluation
+                # uses a fixed draw so a prediction is a deterministic function of the input.
+                generator = None
+                if not self.training:
+                    generator = torch.Generator(device=xyz.device).manual_seed(0)
+                keep = random_valid_subset(valid, self.num_points, generator=generator)
             points = gather(xyz, keep)
             centers_idx = farthest_point_sample(points, self.num_regions)
             centers = gather(points, centers_idx)
             groups = k_nearest(centers, points, self.region_size)
         return points, centers, groups
 
-    def forward(self, xyz: torch.Tensor, valid: torch.Tensor) -> PointRegions:
-        points, centers, groups = self.group(xyz, valid)
+    def forward(
+        self, xyz: torch.Tensor, valid: torch.Tensor, generators: list[torch.Generator] | None = None
+    ) -> PointRegions:
+        points, centers, groups = self.group(xyz, valid, generators)
         offsets = (gather(points, groups) - centers.unsqueeze(-2)) * self.offset_scale
         features = self.pointnet(offsets)
         return PointRegions(features=features, centers=centers, points=points, groups=groups)

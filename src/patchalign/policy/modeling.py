@@ -95,7 +95,7 @@ class PatchAlignPolicy(nn.Module):
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]
 
-    def encode_scene(self, batch: dict[str, Any]) -> SceneTokens:
+    def encode_scene(self, batch: dict[str, Any], generators: list[torch.Generator] | None = None) -> SceneTokens:
         """Fused scene tokens of a (validated) batch."""
         rgb, pcd = batch["rgb"], batch["pcd"].float()
         b, ncam, _, height, width = rgb.shape
@@ -120,11 +120,11 @@ class PatchAlignPolicy(nn.Module):
         pcd_norm = torch.where(pixel_valid.unsqueeze(2), pcd_norm, torch.zeros_like(pcd_norm))
         patch_xyz, patch_valid = patch_positions(pcd_norm, pixel_valid, self.config.patch_stride, self.config.patch_xyz)
         gripper_xyz = self.normalize_xyz(batch["gripper_history"][:, -1, :3].float())
-        return self.fusion(patch_features, patch_xyz, patch_valid, pcd_norm, pixel_valid, gripper_xyz)
+        return self.fusion(patch_features, patch_xyz, patch_valid, pcd_norm, pixel_valid, gripper_xyz, generators)
 
-    def encode(self, batch: dict[str, Any]) -> ExpertContext:
+    def encode(self, batch: dict[str, Any], generators: list[torch.Generator] | None = None) -> ExpertContext:
         """Everything the denoiser needs from one observation (computed once per call)."""
-        scene = self.encode_scene(batch)
+        scene = self.encode_scene(batch, generators)
         language, language_valid = self.language(list(batch["instruction"]))
         history = self._pose_features(batch["gripper_history"].float())
         history = torch.cat([history, batch["gripper_history"][..., 7:8].float()], dim=-1)
@@ -149,18 +149,29 @@ class PatchAlignPolicy(nn.Module):
 
     # --- training -------------------------------------------------------------------------
     def compute_losses(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
-        """Loss terms of one batch: ``loss`` (weighted total), ``position``, ``rotation``, ``openness``."""
+        """Loss terms of one batch: ``loss`` (weighted total), ``position``, ``rotation``, ``openness``.
+
+        If the batch holds ``sample_seeds`` ``(B,)`` int64, every random draw of a sample (its
+        point subset, diffusion step and noise) comes from its own seed: the loss of a sample
+        then does not depend on which batch or process it is in (exact resume, DDP equivalence).
+        """
         b = validate_batch(batch, self.config, training=True)
         cfg = self.config
-        ctx = self.encode(batch)
+        device = batch["action"].device
+        generators = _sample_generators(batch, device)
+        ctx = self.encode(batch, generators)
         action = batch["action"].float()
         current = batch["gripper_history"][:, -1, :3].float()
         target = pose_to_features(action)
         target_xyz = self._target_xyz(target[..., :3], current)
         target_rot = target[..., 3:]
-        device = action.device
-        timesteps = self.diffusion.sample_timesteps(b, device)
-        noise_xyz, noise_rot = torch.randn_like(target_xyz), torch.randn_like(target_rot)
+        if generators is None:
+            timesteps = self.diffusion.sample_timesteps(b, device)
+            noise_xyz, noise_rot = torch.randn_like(target_xyz), torch.randn_like(target_rot)
+        else:
+            timesteps = torch.cat([self.diffusion.sample_timesteps(1, device, g) for g in generators])
+            noise_xyz = torch.stack([torch.randn(target_xyz.shape[1:], device=device, generator=g) for g in generators])
+            noise_rot = torch.stack([torch.randn(target_rot.shape[1:], device=device, generator=g) for g in generators])
         noisy_xyz, noisy_rot = self.diffusion.add_noise(target_xyz, target_rot, noise_xyz, noise_rot, timesteps)
         eps_xyz, eps_rot, openness_logit = self.expert.denoise(
             torch.cat([noisy_xyz, noisy_rot], dim=-1), timesteps, ctx, self._scene_xyz(noisy_xyz, current)
@@ -175,8 +186,9 @@ class PatchAlignPolicy(nn.Module):
     def compute_loss(self, batch: dict[str, Any]) -> torch.Tensor:
         return self.compute_losses(batch)["loss"]
 
-    def forward(self, batch: dict[str, Any]) -> torch.Tensor:
-        return self.compute_loss(batch)
+    def forward(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """The loss terms (what DistributedDataParallel calls)."""
+        return self.compute_losses(batch)
 
     # --- inference ------------------------------------------------------------------------
     @torch.no_grad()
@@ -289,6 +301,16 @@ class PatchAlignPolicy(nn.Module):
                 f"unexpected {unexpected[:8]}"
             )
         return policy.to(map_location)
+
+
+def _sample_generators(batch: dict[str, Any], device: torch.device) -> list[torch.Generator] | None:
+    seeds = batch.get("sample_seeds")
+    if seeds is None:
+        return None
+    seeds = torch.as_tensor(seeds).flatten().tolist()
+    if len(seeds) != len(batch["instruction"]):
+        raise ValueError(f"batch['sample_seeds'] must hold one seed per sample, got {len(seeds)}")
+    return [torch.Generator(device=device).manual_seed(int(s)) for s in seeds]
 
 
 def _atomic_write(path: Path, write) -> None:

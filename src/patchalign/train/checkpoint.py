@@ -1,0 +1,128 @@
+"""Checkpoints: one folder per step, written atomically, with ``last`` and ``best`` pointers.
+
+Layout of a run folder::
+
+    OUT/checkpoints/00001000/   config.json (policy config + full train config),
+                                model.safetensors (trainable weights),
+                                training_state.pt (optimizer, scheduler, EMA, step, RNG, sampler)
+    OUT/checkpoints/last -> 00001000    (symlink, replaced atomically)
+    OUT/checkpoints/best -> 00000500    (lowest validation metric so far)
+
+A checkpoint folder is assembled under ``checkpoints/.tmp-*`` and renamed into place, so a
+run killed mid-write leaves at most a temp folder that is never picked up (and is removed by
+the next save). A checkpoint folder is also a valid ``PatchAlignPolicy.from_pretrained`` folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+import torch
+
+STATE_NAME = "training_state.pt"
+STEP_DIGITS = 8
+
+
+def checkpoints_dir(run_dir: Path) -> Path:
+    return Path(run_dir) / "checkpoints"
+
+
+def step_dirs(run_dir: Path) -> list[Path]:
+    """Complete step checkpoints of a run, oldest first."""
+    root = checkpoints_dir(run_dir)
+    if not root.is_dir():
+        return []
+    found = [p for p in root.iterdir() if p.is_dir() and not p.is_symlink() and p.name.isdigit()
+             and (p / STATE_NAME).is_file()]
+    return sorted(found, key=lambda p: int(p.name))
+
+
+def _point(root: Path, name: str, target: Path) -> None:
+    """Atomically make ``root/name`` a relative symlink to ``target``."""
+    tmp = root / f".{name}-{uuid.uuid4().hex[:8]}"
+    os.symlink(target.name, tmp)
+    os.replace(tmp, root / name)
+
+
+def write_checkpoint(
+    run_dir: Path,
+    step: int,
+    *,
+    save_model,
+    train_config: dict[str, Any],
+    state: dict[str, Any],
+    mark_best: bool = False,
+    keep_last: int = 3,
+) -> Path:
+    """Write the checkpoint of ``step`` and update the pointers.
+
+    Args:
+        save_model: ``callable(folder)`` writing config.json + model.safetensors into folder.
+        train_config: the full resolved training configuration (stored in config.json).
+        state: the training state (torch-serialisable).
+        mark_best: point ``best`` at this checkpoint.
+        keep_last: step checkpoints kept besides the ones ``last``/``best`` point at.
+    """
+    root = checkpoints_dir(run_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    for stale in root.glob(".tmp-*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    final = root / f"{step:0{STEP_DIGITS}d}"
+    if not (final / STATE_NAME).is_file():
+        tmp = root / f".tmp-{step}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir()
+        save_model(tmp)
+        meta = json.loads((tmp / "config.json").read_text())
+        meta["train_config"] = train_config
+        meta["step"] = step
+        (tmp / "config.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
+        torch.save(state, tmp / STATE_NAME)
+        if final.exists():  # an incomplete folder of the same name (no state file): replace it
+            shutil.rmtree(final)
+        os.rename(tmp, final)
+    _point(root, "last", final)
+    if mark_best:
+        _point(root, "best", final)
+    prune(run_dir, keep_last)
+    return final
+
+
+def prune(run_dir: Path, keep_last: int) -> None:
+    """Delete old step checkpoints, never the ones ``last`` or ``best`` point at."""
+    root = checkpoints_dir(run_dir)
+    protected = {(root / name).resolve() for name in ("last", "best") if (root / name).exists()}
+    steps = step_dirs(run_dir)
+    for folder in steps[: max(0, len(steps) - keep_last)]:
+        if folder.resolve() not in protected:
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def resolve_checkpoint(path: str | os.PathLike) -> Path:
+    """A run folder (-> its ``checkpoints/last``) or a checkpoint folder -> the checkpoint folder."""
+    path = Path(path)
+    if (path / STATE_NAME).is_file():
+        return path.resolve()
+    last = checkpoints_dir(path) / "last"
+    if (last / STATE_NAME).is_file():
+        return last.resolve()
+    steps = step_dirs(path)
+    if steps:  # 'last' missing (killed between rename and pointer update): newest complete one
+        return steps[-1]
+    raise FileNotFoundError(
+        f"{path} is neither a checkpoint folder (with {STATE_NAME}) nor a run folder with "
+        f"checkpoints/last"
+    )
+
+
+def read_checkpoint_config(folder: Path) -> dict[str, Any]:
+    return json.loads((Path(folder) / "config.json").read_text())
+
+
+def load_training_state(folder: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    # The state holds optimizer tensors, numpy RNG state and python ints: our own file.
+    return torch.load(Path(folder) / STATE_NAME, map_location=map_location, weights_only=False)

@@ -1,0 +1,100 @@
+"""``patchalign train`` and ``patchalign cache-features``.
+
+    patchalign train --preset NAME --data STORE --out DIR [--max-steps N] [--resume DIR]
+                     [--set section.field=value ...]
+
+Multi-GPU: ``torchrun --nproc_per_node=N -m patchalign train ...`` (DDP; the global batch is
+``optim.batch_size`` × N × ``optim.grad_accumulation``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import textwrap
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def build_config(args: argparse.Namespace):
+    from patchalign.train.config import TrainConfig, apply_overrides, load_preset
+
+    if args.config:
+        config = TrainConfig.from_dict(json.loads(Path(args.config).read_text()))
+    else:
+        config = load_preset(args.preset)
+    overrides = list(args.set or [])
+    if args.data:
+        overrides.append(f"data.store={json.dumps(str(args.data))}")
+    if args.max_steps is not None:
+        overrides.append(f"max_steps={args.max_steps}")
+    if getattr(args, "budget_minutes", None) is not None:
+        overrides.append(f"time_budget_minutes={args.budget_minutes}")
+    return apply_overrides(config, overrides)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from patchalign.train.trainer import Trainer
+
+    config = build_config(args)
+    if config.data.store is None and args.resume is None:
+        if args.preset != "smoke":
+            raise SystemExit("--data STORE is required (only the smoke preset makes its own synthetic store)")
+        from patchalign.data import make_synthetic_store
+
+        store_path = Path(args.out) / "synthetic_store"
+        if not store_path.exists():
+            log.info("smoke preset: writing a synthetic store to %s", store_path)
+            make_synthetic_store(store_path, episodes=8, image_size=config.model.image_size, seed=config.seed,
+                                 mode="keyframe" if config.data.mode == "keypose" else "dense")
+        from patchalign.train.config import apply_overrides
+
+        config = apply_overrides(config, [f"data.store={json.dumps(str(store_path))}"])
+    trainer = Trainer(config, args.out, resume=args.resume)
+    summary = trainer.fit()
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def run_cache(args: argparse.Namespace) -> int:
+    from patchalign.data import EpisodeStore
+    from patchalign.train.feature_cache import FeatureCache, sampler_config_for
+
+    config = build_config(args)
+    if config.data.store is None:
+        raise SystemExit("--data STORE is required")
+    store = EpisodeStore.open(config.data.store)
+    cache = FeatureCache.for_training(store, sampler_config_for(config), config.model, folder=args.out, build=True)
+    print(f"feature cache ready: {cache.folder}")
+    return 0
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="smoke", help="preset name (patchalign/configs/NAME.json)")
+    parser.add_argument("--config", help="a full TrainConfig JSON instead of a preset")
+    parser.add_argument("--data", help="episode store")
+    parser.add_argument("--max-steps", type=int)
+    parser.add_argument("--set", action="append", metavar="FIELD=VALUE",
+                        help="override any field, e.g. --set model.embedding_dim=192 --set optim.lr=3e-4")
+
+
+def register(subparsers) -> None:
+    from patchalign.train.config import describe_fields, preset_names
+
+    epilog = "presets: " + ", ".join(preset_names()) + "\n\nfields (defaults):\n" + describe_fields()
+    train = subparsers.add_parser(
+        "train", help="train a policy", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=textwrap.dedent(__doc__), epilog=epilog,
+    )
+    _common(train)
+    train.add_argument("--out", required=True, help="run folder (checkpoints/, tensorboard/, metrics.jsonl)")
+    train.add_argument("--resume", help="a run folder (continues from its checkpoints/last) or a checkpoint folder")
+    train.add_argument("--budget-minutes", type=float, help="stop after this much training time")
+    train.set_defaults(func=run_train)
+
+    cache = subparsers.add_parser("cache-features", help="precompute frozen CLIP features of a store")
+    _common(cache)
+    cache.add_argument("--out", help="cache folder (default: next to the store)")
+    cache.set_defaults(func=run_cache)

@@ -1,0 +1,251 @@
+"""Training configuration: typed dataclasses, presets stored as JSON data, dotted overrides.
+
+A run is fully described by one :class:`TrainConfig` (model, data, optimisation, run
+control). Presets live in ``patchalign/configs/<name>.json`` and hold only the fields that
+differ from the defaults, so ``diff`` of two presets is the difference of two setups. Any
+field can be overridden with ``--set section.field=value`` (values parsed as JSON when
+possible: ``--set model.embedding_dim=192``, ``--set data.cameras='["front"]'``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from patchalign.policy.configuration import PolicyConfig
+
+
+@dataclass
+class DataConfig:
+    """Which samples the policy sees."""
+
+    store: str | None = None
+    """Path of the episode store (``patchalign.data.EpisodeStore``)."""
+    mode: str = "keypose"
+    """``keypose`` (next keyframe) or ``trajectory`` (next L poses)."""
+    cameras: list[str] | None = None
+    """Camera names to use, in order (None = all stored cameras)."""
+    trajectory_to_keyframe: bool = False
+    """Trajectory mode: resample the path to the next keyframe (3DDA CALVIN)."""
+    frame_stride: int = 1
+    val_fraction: float = 0.1
+    """Episodes held out per task for validation (at least one stays for training)."""
+    split_seed: int = 0
+    augment_rescale: bool = False
+    """3DDA's joint RGB/XYZ random rescale (training only)."""
+    rescale_range: tuple[float, float] = (0.75, 1.25)
+    skip_corrupt: bool = False
+    """Skip (and report) corrupt episodes instead of failing."""
+    num_workers: int = 0
+    """DataLoader worker processes (0: load in the training process)."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("keypose", "trajectory"):
+            raise ValueError(f"data.mode must be 'keypose' or 'trajectory', got {self.mode!r}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"data.val_fraction must be in [0, 1), got {self.val_fraction}")
+        self.rescale_range = tuple(float(v) for v in self.rescale_range)
+        if len(self.rescale_range) != 2 or not 0 < self.rescale_range[0] <= self.rescale_range[1]:
+            raise ValueError(f"data.rescale_range must be (low, high) with 0 < low <= high, got {self.rescale_range}")
+        if self.num_workers < 0:
+            raise ValueError("data.num_workers must be >= 0")
+
+
+@dataclass
+class OptimConfig:
+    """Optimiser and schedule (paper: Adam, lr 1e-4, batch 160)."""
+
+    optimizer: str = "adam"
+    """``adam`` or ``adamw``."""
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    betas: tuple[float, float] = (0.9, 0.999)
+    batch_size: int = 160
+    """Per-process batch; global batch = batch_size × processes × grad_accumulation."""
+    grad_accumulation: int = 1
+    grad_clip: float = 0.0
+    """Max gradient norm (0 = no clipping)."""
+    schedule: str = "constant"
+    """``constant`` (the paper) or ``cosine`` (after ``warmup_steps`` of linear warm-up)."""
+    warmup_steps: int = 0
+    min_lr_ratio: float = 0.0
+    ema: bool = False
+    ema_decay: float = 0.999
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in ("adam", "adamw"):
+            raise ValueError(f"optim.optimizer must be 'adam' or 'adamw', got {self.optimizer!r}")
+        if not self.lr > 0:
+            raise ValueError(f"optim.lr must be > 0, got {self.lr}")
+        if self.batch_size < 1 or self.grad_accumulation < 1:
+            raise ValueError("optim.batch_size and optim.grad_accumulation must be >= 1")
+        if self.schedule not in ("constant", "cosine"):
+            raise ValueError(f"optim.schedule must be 'constant' or 'cosine', got {self.schedule!r}")
+        if self.warmup_steps < 0 or self.grad_clip < 0 or self.weight_decay < 0:
+            raise ValueError("optim.warmup_steps, grad_clip and weight_decay must be >= 0")
+        if not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(f"optim.ema_decay must be in (0, 1), got {self.ema_decay}")
+        self.betas = tuple(float(b) for b in self.betas)
+
+
+@dataclass
+class TrainConfig:
+    """One training run."""
+
+    model: PolicyConfig = field(default_factory=PolicyConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    # --- run control ----------------------------------------------------------------
+    max_steps: int = 600_000
+    """Optimiser steps (3DDA trained RLBench for 600k iterations)."""
+    time_budget_minutes: float = 0.0
+    """Stop (and checkpoint) after this much training time; 0 = no limit."""
+    seed: int = 0
+    precision: str = "fp32"
+    """``fp32`` or ``bf16`` (autocast on CPU and CUDA)."""
+    compile: bool = False
+    """``torch.compile`` the action expert."""
+    device: str = "auto"
+    feature_cache: str = "off"
+    """``off``, ``auto`` (cache frozen CLIP features next to the store when augmentation is off),
+    or a folder for the cache."""
+    feature_cache_dtype: str = "float32"
+    """Storage dtype of cached features: ``float32`` (exact) or ``float16`` (half the disk)."""
+    # --- logging, validation, checkpoints ----------------------------------------------
+    log_every: int = 10
+    val_every: int = 1000
+    val_batches: int = 4
+    """Validation batches per evaluation (0 = the whole validation split)."""
+    val_sample_actions: bool = True
+    """Also sample actions on validation batches (position/rotation/openness errors)."""
+    checkpoint_every: int = 5000
+    keep_last: int = 3
+    best_metric: str = "val/position_error_cm"
+    """Validation metric that picks ``checkpoints/best`` (lower is better)."""
+    wandb: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.model, dict):
+            self.model = PolicyConfig.from_dict(self.model)
+        if isinstance(self.data, dict):
+            self.data = DataConfig(**self.data)
+        if isinstance(self.optim, dict):
+            self.optim = OptimConfig(**self.optim)
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
+        for name in ("log_every", "val_every", "checkpoint_every", "keep_last"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if self.feature_cache_dtype not in ("float32", "float16"):
+            raise ValueError(f"feature_cache_dtype must be 'float32' or 'float16', got {self.feature_cache_dtype!r}")
+        if self.time_budget_minutes < 0 or self.val_batches < 0:
+            raise ValueError("time_budget_minutes and val_batches must be >= 0")
+        if self.data.mode == "keypose" and self.model.horizon != 1:
+            raise ValueError(f"keypose mode predicts one pose: model.horizon must be 1, got {self.model.horizon}")
+        if self.feature_cache != "off" and self.data.augment_rescale:
+            raise ValueError(
+                "feature_cache needs data.augment_rescale=false: cached CLIP features are of the "
+                "un-augmented images"
+            )
+
+    # --- serialisation -----------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["model"] = self.model.to_dict()
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+        data = dict(data)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig field(s): {unknown}")
+        sections = {"model": PolicyConfig, "data": DataConfig, "optim": OptimConfig}
+        for name, section_cls in sections.items():
+            if name in data and isinstance(data[name], dict):
+                fields = {f.name for f in dataclasses.fields(section_cls)}
+                bad = sorted(set(data[name]) - fields)
+                if bad:
+                    raise ValueError(f"unknown {name} field(s): {bad}")
+                data[name] = section_cls(**data[name]) if name != "model" else PolicyConfig.from_dict(data[name])
+        return cls(**data)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True))
+
+
+# --- presets --------------------------------------------------------------------------------
+def preset_names() -> list[str]:
+    folder = resources.files("patchalign") / "configs"
+    return sorted(p.name[: -len(".json")] for p in folder.iterdir() if p.name.endswith(".json"))
+
+
+def load_preset(name: str) -> TrainConfig:
+    """The preset ``name`` (``patchalign/configs/<name>.json``) as a validated TrainConfig."""
+    names = preset_names()
+    if name not in names:
+        raise ValueError(f"unknown preset {name!r}; available: {', '.join(names)}")
+    data = json.loads((resources.files("patchalign") / "configs" / f"{name}.json").read_text())
+    data.pop("_comment", None)
+    return TrainConfig.from_dict(data)
+
+
+def _parse_value(raw: str, current: Any, hint: Any) -> Any:
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw  # a bare string
+    if isinstance(current, bool) or hint is bool:
+        if isinstance(value, str) and value.lower() in ("true", "false", "yes", "no", "1", "0"):
+            return value.lower() in ("true", "yes", "1")
+        if not isinstance(value, bool):
+            raise ValueError(f"expected true/false, got {raw!r}")
+    elif isinstance(current, float) and isinstance(value, int):
+        value = float(value)
+    elif isinstance(current, tuple) and isinstance(value, list):
+        value = tuple(value)
+    return value
+
+
+def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
+    """Apply ``section.field=value`` (or ``field=value`` for top-level fields) overrides."""
+    data = config.to_dict()
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} must look like section.field=value")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        target, cls = data, TrainConfig
+        for part in parts[:-1]:
+            if part not in ("model", "data", "optim") or not isinstance(target.get(part), dict):
+                raise ValueError(f"unknown config section {part!r} in {key!r} (sections: model, data, optim)")
+            target = target[part]
+            cls = {"model": PolicyConfig, "data": DataConfig, "optim": OptimConfig}[part]
+        name = parts[-1]
+        hints = typing.get_type_hints(cls)
+        if name not in hints or name not in target:
+            fields = sorted(f.name for f in dataclasses.fields(cls))
+            raise ValueError(f"unknown field {key!r}; {cls.__name__} has: {', '.join(fields)}")
+        target[name] = _parse_value(raw.strip(), target[name], hints[name])
+    return TrainConfig.from_dict(data)
+
+
+def describe_fields() -> str:
+    """A listing of every overridable field with its default (for ``--help``)."""
+    lines = []
+    for section, cls in (("", TrainConfig), ("model.", PolicyConfig), ("data.", DataConfig), ("optim.", OptimConfig)):
+        for f in dataclasses.fields(cls):
+            if f.name in ("model", "data", "optim", "extra"):
+                continue
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            lines.append(f"  {section}{f.name} = {json.dumps(default) if not isinstance(default, tuple) else list(default)}")
+    return "\n".join(lines)

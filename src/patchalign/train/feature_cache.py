@@ -1,0 +1,151 @@
+"""Frozen-feature cache: CLIP backbone outputs of every stored frame, computed once.
+
+The CLIP ResNet-50 is frozen, so with image augmentation off its output for a frame never
+changes; it was ~40% of 3DDA's training step. The cache stores, per level the pyramid needs
+(layers 2–4 for the stride-8 output), an array ``(frames, ncam, C_l, h_l, w_l)`` over all
+frames of the store, plus an index from (episode, frame) to a row.
+
+The cache is keyed by everything its content depends on — backbone weights source (and the
+regenerated weights' fingerprint for random ones), image size, pyramid stride, cameras,
+storage dtype and the store's episodes — and lives in a folder named by that key, so changing
+any of them uses (or builds) another cache; a stale or half-built one is never read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from patchalign.data import EpisodeStore, SamplerConfig
+from patchalign.data.sampler import resize_images
+from patchalign.encoders.clip_weights import fingerprint, load_clip
+from patchalign.encoders.vision import FrozenCLIPResNet, levels_for_stride
+from patchalign.policy.configuration import PolicyConfig
+
+log = logging.getLogger(__name__)
+
+META_NAME = "cache.json"
+
+
+def sampler_config_for(config) -> SamplerConfig:
+    """The SamplerConfig a TrainConfig trains with (same image selection as the trainer)."""
+    cfg = config
+    return SamplerConfig(
+        mode=cfg.data.mode, horizon=cfg.model.horizon, nhist=cfg.model.num_history, cameras=cfg.data.cameras,
+        image_size=cfg.model.image_size, trajectory_to_keyframe=cfg.data.trajectory_to_keyframe,
+        frame_stride=cfg.data.frame_stride,
+    )
+
+
+def _camera_names(store: EpisodeStore, cameras) -> list[str]:
+    return list(cameras) if cameras is not None else list(store.episode_meta(0).cameras)
+
+
+class FeatureCache:
+    """Read access to a built cache (memory-mapped arrays)."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        meta = json.loads((self.folder / META_NAME).read_text())
+        self.meta = meta
+        self.levels: list[str] = meta["levels"]
+        self.offsets: dict[int, int] = {int(k): v for k, v in meta["offsets"].items()}
+        self.reopen()
+
+    def reopen(self) -> None:
+        self.arrays = {name: np.load(self.folder / f"{name}.npy", mmap_mode="r") for name in self.levels}
+
+    def lookup(self, episodes, frames) -> dict[str, torch.Tensor]:
+        """Features of samples ``(episode, frame)``: ``{level: (B, ncam, C, h, w) float32}``."""
+        rows = [self.offsets[int(e)] + int(f) for e, f in zip(episodes, frames)]
+        return {name: torch.from_numpy(np.asarray(arr[rows], dtype=np.float32)) for name, arr in self.arrays.items()}
+
+    # --- building -------------------------------------------------------------------------
+    @staticmethod
+    def key(store: EpisodeStore, sampler: SamplerConfig, model: PolicyConfig, backbone: torch.nn.Module,
+            dtype: str) -> dict:
+        episodes = [(store.episode_meta(i).name, store.episode_meta(i).num_frames) for i in range(len(store))]
+        return {
+            "store": str(Path(store.path).resolve()),
+            "episodes": episodes,
+            "backbone_weights": model.backbone_weights,
+            "backbone_fingerprint": fingerprint(backbone),
+            "image_size": model.image_size,
+            "patch_stride": model.patch_stride,
+            "cameras": _camera_names(store, sampler.cameras),
+            "dtype": dtype,
+        }
+
+    @classmethod
+    def for_training(cls, store: EpisodeStore, sampler: SamplerConfig, model: PolicyConfig, *,
+                     folder: str | os.PathLike | None = None, device: torch.device | str = "cpu",
+                     build: bool = True, dtype: str = "float32", batch_size: int = 16) -> "FeatureCache":
+        """Open the cache matching this configuration, building it first if needed."""
+        clip = load_clip(model.backbone_weights, seed=model.backbone_seed, random_init=model.random_backbone_init)
+        backbone = FrozenCLIPResNet(clip.visual, levels_for_stride(model.patch_stride))
+        key = cls.key(store, sampler, model, backbone, dtype)
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+        root = Path(folder) if folder else Path(str(Path(store.path).resolve()) + ".feature_cache")
+        target = root / digest
+        if (target / META_NAME).is_file():
+            return cls(target)
+        if not build:
+            raise FileNotFoundError(f"no feature cache at {target}")
+        log.info("building the frozen-feature cache at %s", target)
+        _build(store, sampler, backbone.to(device), key, target, dtype, batch_size, torch.device(device))
+        return cls(target)
+
+
+@torch.no_grad()
+def _build(store: EpisodeStore, sampler: SamplerConfig, backbone: FrozenCLIPResNet, key: dict, target: Path,
+           dtype: str, batch_size: int, device: torch.device) -> None:
+    from tqdm.auto import tqdm
+
+    cameras = key["cameras"]
+    total = sum(n for _, n in key["episodes"])
+    tmp = target.parent / f".tmp-{target.name}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir(parents=True)
+    try:
+        arrays: dict[str, np.ndarray] = {}
+        offsets: dict[int, int] = {}
+        row = 0
+        size = sampler.output_size
+        with tqdm(total=total, desc="feature cache", unit="frame") as bar:
+            for ep in range(len(store)):
+                offsets[ep] = row
+                n = store.episode_meta(ep).num_frames
+                for start in range(0, n, batch_size):
+                    frames = list(range(start, min(n, start + batch_size)))
+                    images = store.load_frames(ep, frames, cameras)
+                    rgb = torch.from_numpy(images["rgb"]).float() / 255.0  # (F, ncam, 3, H, W)
+                    if size is not None:
+                        rgb = torch.stack([resize_images(r, torch.from_numpy(images["pcd"][i]), size)[0]
+                                           for i, r in enumerate(rgb)])
+                    f, c = rgb.shape[:2]
+                    feats = backbone(rgb.flatten(0, 1).to(device))
+                    for name, value in feats.items():
+                        value = value.unflatten(0, (f, c)).cpu().numpy().astype(dtype)
+                        if name not in arrays:
+                            arrays[name] = np.lib.format.open_memmap(
+                                tmp / f"{name}.npy", mode="w+", dtype=dtype, shape=(total, *value.shape[1:]))
+                        arrays[name][row : row + f] = value
+                    row += f
+                    bar.update(f)
+        for arr in arrays.values():
+            arr.flush()
+        meta = {"key": key, "levels": sorted(arrays), "offsets": offsets, "rows": row}
+        (tmp / META_NAME).write_text(json.dumps(meta))
+        if target.exists():
+            shutil.rmtree(target)
+        os.rename(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

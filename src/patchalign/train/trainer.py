@@ -1,0 +1,459 @@
+"""The training loop: data, optimisation, validation, checkpoints, logging, DDP.
+
+Reproducibility is designed in rather than hoped for:
+
+- the sample order is an :class:`~patchalign.data.EpochSampler` (a permutation per epoch drawn
+  from (seed, epoch)), restored on resume from the number of samples consumed;
+- every random draw of a training sample (augmentation scale, point subset, diffusion step,
+  noise) comes from a seed derived from (run seed, step, micro-batch, episode, frame), so a
+  sample's loss does not depend on the process or the batch it lands in. Hence training N
+  steps in one go, or N/2 + resume + N/2, gives bit-identical weights on CPU, and a
+  2-process DDP run equals a 1-process run with the same global batch (to float tolerance).
+
+Global batch = ``optim.batch_size`` (per process) × processes × ``optim.grad_accumulation``.
+Only rank 0 logs and writes checkpoints.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+import random
+import signal
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from patchalign.data import EpisodeDataset, EpisodeStore, EpochSampler, SamplerConfig, collate_samples, split_episodes
+from patchalign.data.augment import rescale_rgb_pcd
+from patchalign.geometry import quaternion_angle_distance
+from patchalign.policy.modeling import PatchAlignPolicy
+from patchalign.train import checkpoint as ckpt
+from patchalign.train.config import TrainConfig
+from patchalign.train.metrics import MetricLogger
+
+log = logging.getLogger(__name__)
+
+
+def sample_seed(*parts: int) -> int:
+    """A 63-bit seed from integers (numpy's SeedSequence hashing: well mixed, platform-stable)."""
+    return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(2, np.uint64)[0] >> 1)
+
+
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    if name == "auto":
+        return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
+    return torch.device(name)
+
+
+class _Stop:
+    """Turns SIGINT/SIGTERM into a flag the loop checks, so ``last`` is always written."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> "_Stop":
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._previous[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread: rely on the caller
+                pass
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:  # a second signal: give up at once
+            raise KeyboardInterrupt
+        log.warning("signal %d received: finishing this step and writing checkpoints/last", signum)
+        self.requested = True
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def position_rotation_openness_errors(pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per-sample errors of sampled actions ``(B, L, 8)`` against targets.
+
+    Returns ``position_error_cm`` (mean over L of the Euclidean error, cm),
+    ``rotation_error_deg`` (mean geodesic angle) and ``openness_accuracy`` (thresholded at 0.5).
+    """
+    pos = (pred[..., :3] - target[..., :3]).norm(dim=-1).mean(-1) * 100
+    rot = torch.rad2deg(quaternion_angle_distance(pred[..., 3:7], target[..., 3:7], order="xyzw")).mean(-1)
+    opened = ((pred[..., 7] > 0.5) == (target[..., 7] > 0.5)).float().mean(-1)
+    return {"position_error_cm": pos, "rotation_error_deg": rot, "openness_accuracy": opened}
+
+
+class Trainer:
+    """Train a :class:`PatchAlignPolicy` as described by a :class:`TrainConfig`.
+
+    Args:
+        config: the run's configuration (``data.store`` must be set).
+        out_dir: run folder (``checkpoints/``, ``tensorboard/``, ``train_config.json``).
+        resume: a run folder or a checkpoint folder to continue from.
+    """
+
+    def __init__(self, config: TrainConfig, out_dir: str | os.PathLike, *, resume: str | os.PathLike | None = None):
+        self.out_dir = Path(out_dir)
+        self.resume_from = ckpt.resolve_checkpoint(resume) if resume else None
+        if self.resume_from is not None:
+            config = _config_for_resume(config, self.resume_from)
+        self.config = config
+        if not config.data.store:
+            raise ValueError("data.store is not set: pass --data STORE")
+        self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.device = resolve_device(config.device, self.local_rank)
+        if self.world_size > 1 and not dist.is_initialized():
+            dist.init_process_group(backend="nccl" if self.device.type == "cuda" else "gloo")
+        self.is_main = self.rank == 0
+        torch.manual_seed(config.seed)
+        self._build_data()
+        self._build_model()
+        self.step = 0
+        self.samples_consumed = 0
+        self.best_value = math.inf
+        self.history: list[dict[str, float]] = []
+        if self.resume_from is not None:
+            self._load_state(self.resume_from)
+
+    # --- construction -------------------------------------------------------------------
+    def _build_data(self) -> None:
+        cfg = self.config
+        self.store = EpisodeStore.open(cfg.data.store, on_corrupt="skip" if cfg.data.skip_corrupt else "raise")
+        if getattr(self.store, "skipped", None):
+            log.warning("skipping %d corrupt episode(s): %s", len(self.store.skipped),
+                        [str(s) for s in self.store.skipped])
+        if len(self.store) == 0:
+            raise ValueError(f"store {cfg.data.store} holds no episodes")
+        train_ids, val_ids = split_episodes(self.store, cfg.data.val_fraction, cfg.data.split_seed)
+        sampler_cfg = SamplerConfig(
+            mode=cfg.data.mode, horizon=cfg.model.horizon, nhist=cfg.model.num_history,
+            cameras=cfg.data.cameras, image_size=cfg.model.image_size,
+            trajectory_to_keyframe=cfg.data.trajectory_to_keyframe, frame_stride=cfg.data.frame_stride,
+        )
+        self.train_set = EpisodeDataset(self.store, sampler_cfg, train_ids)
+        self.val_set = EpisodeDataset(self.store, sampler_cfg, val_ids) if val_ids else None
+        if len(self.train_set) == 0:
+            raise ValueError("the training split has no samples")
+        ncam = self.train_set[0]["rgb"].shape[0]
+        if ncam != cfg.model.num_cameras:
+            raise ValueError(
+                f"the data gives {ncam} camera(s) per sample but model.num_cameras={cfg.model.num_cameras}; "
+                f"set data.cameras or model.num_cameras"
+            )
+        self.order = EpochSampler(len(self.train_set), seed=cfg.seed, rank=self.rank, world_size=self.world_size,
+                                  drop_last=self.world_size > 1)
+        self.feature_cache = None
+        if cfg.feature_cache != "off":
+            from patchalign.train.feature_cache import FeatureCache
+
+            folder = None if cfg.feature_cache == "auto" else cfg.feature_cache
+            build = dict(folder=folder, device=self.device, dtype=cfg.feature_cache_dtype)
+            if self.is_main:  # rank 0 builds; the others wait, then open what it wrote
+                self.feature_cache = FeatureCache.for_training(self.store, sampler_cfg, cfg.model, **build)
+            if self.world_size > 1:
+                dist.barrier()
+            if not self.is_main:
+                self.feature_cache = FeatureCache.for_training(self.store, sampler_cfg, cfg.model, build=False, **build)
+
+    def _build_model(self) -> None:
+        cfg = self.config
+        self.policy = PatchAlignPolicy(cfg.model).to(self.device)
+        if cfg.compile:
+            self.policy.expert.compile()
+        self.model: torch.nn.Module = self.policy
+        if self.world_size > 1:
+            self.model = torch.nn.parallel.DistributedDataParallel(
+                self.policy, device_ids=[self.device.index] if self.device.type == "cuda" else None
+            )
+        params = self.policy.trainable_parameters()
+        opt_cls = torch.optim.AdamW if cfg.optim.optimizer == "adamw" else torch.optim.Adam
+        self.optimizer = opt_cls(params, lr=cfg.optim.lr, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
+        self.ema = None
+        if cfg.optim.ema:
+            self.ema = {n: p.detach().clone() for n, p in self.policy.named_parameters() if p.requires_grad}
+
+    def _lr_factor(self, step: int) -> float:
+        o = self.config.optim
+        if o.warmup_steps and step < o.warmup_steps:
+            return (step + 1) / o.warmup_steps
+        if o.schedule == "cosine":
+            span = max(1, self.config.max_steps - o.warmup_steps)
+            progress = min(1.0, (step - o.warmup_steps) / span)
+            return o.min_lr_ratio + (1 - o.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+        return 1.0
+
+    # --- batches ------------------------------------------------------------------------
+    def _batches(self) -> Iterator[dict[str, Any]]:
+        """Collated training batches in the sampler's order (optionally via worker processes)."""
+        size = self.config.optim.batch_size
+        indices = iter(self.order)
+        if self.config.data.num_workers == 0:
+            while True:
+                yield collate_samples([self.train_set[next(indices)] for _ in range(size)])
+        batch_indices = (list(next(indices) for _ in range(size)) for _ in iter(int, 1))
+        loader = torch.utils.data.DataLoader(
+            self.train_set, batch_sampler=batch_indices, num_workers=self.config.data.num_workers,
+            collate_fn=collate_samples, persistent_workers=True,
+        )
+        yield from loader
+
+    def _prepare(self, batch: dict[str, Any], step: int, micro: int, *, train: bool) -> dict[str, Any]:
+        """Seeds, augmentation, cached features; move to the device."""
+        cfg = self.config
+        seeds = [sample_seed(cfg.seed, step, micro, e, f) for e, f in zip(batch["episode"], batch["frame"])]
+        if train and cfg.data.augment_rescale:
+            low, high = cfg.data.rescale_range
+            scales = [low + (high - low) * np.random.default_rng(s).random() for s in seeds]
+            batch["rgb"], batch["pcd"] = rescale_rgb_pcd(batch["rgb"], batch["pcd"], scales)
+        if self.feature_cache is not None:
+            batch["backbone_features"] = self.feature_cache.lookup(batch["episode"], batch["frame"])
+        batch["sample_seeds"] = torch.tensor(seeds, dtype=torch.int64)
+        out = {}
+        for key, value in batch.items():
+            if isinstance(value, torch.Tensor):
+                value = value.to(self.device, non_blocking=True)
+            elif isinstance(value, dict):
+                value = {k: v.to(self.device, non_blocking=True) for k, v in value.items()}
+            out[key] = value
+        return out
+
+    def _autocast(self):
+        if self.config.precision == "bf16":
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    # --- the loop -----------------------------------------------------------------------
+    def fit(self) -> dict[str, float]:
+        cfg = self.config
+        metrics = MetricLogger(self.out_dir, cfg, enabled=self.is_main)
+        if self.is_main:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            cfg.save(self.out_dir / "train_config.json")
+        self.order.load_state_dict(self.order.state_after(self.samples_consumed // self.world_size))
+        batches = self._batches()
+        accum = cfg.optim.grad_accumulation
+        global_batch = cfg.optim.batch_size * self.world_size * accum
+        trainable = self.policy.trainable_parameters()
+        started, budget = time.monotonic(), cfg.time_budget_minutes * 60
+        progress = metrics.progress(cfg.max_steps, self.step) if cfg.progress else None
+        stopped_by = "max_steps"
+        last_val: dict[str, float] = {}
+        with _Stop() as stop:
+            while self.step < cfg.max_steps:
+                tic = time.perf_counter()
+                self.model.train()
+                torch.manual_seed(sample_seed(cfg.seed, self.step, 0xD0))  # any unseeded draw (dropout)
+                terms_sum: dict[str, float] = {}
+                for micro in range(accum):
+                    batch = self._prepare(next(batches), self.step, micro, train=True)
+                    sync = micro == accum - 1 or self.world_size == 1
+                    no_sync = contextlib.nullcontext() if sync else self.model.no_sync()
+                    with no_sync, self._autocast():
+                        terms = self.model(batch)
+                        (terms["loss"] / accum).backward()
+                    for k, v in terms.items():
+                        terms_sum[k] = terms_sum.get(k, 0.0) + float(v.detach()) / accum
+                grad_norm = None
+                if cfg.optim.grad_clip > 0:
+                    grad_norm = float(torch.nn.utils.clip_grad_norm_(trainable, cfg.optim.grad_clip))
+                self.optimizer.step()
+                self.scheduler.step()
+                self.optimizer.zero_grad(set_to_none=True)
+                self._update_ema()
+                self.step += 1
+                self.samples_consumed += global_batch
+                dt = time.perf_counter() - tic
+                if self.is_main and (self.step % cfg.log_every == 0 or self.step == 1):
+                    scalars = {f"train/{k}": v for k, v in terms_sum.items()}
+                    scalars["train/lr"] = self.scheduler.get_last_lr()[0]
+                    scalars["train/samples_per_s"] = global_batch / dt
+                    if grad_norm is not None:
+                        scalars["train/grad_norm"] = grad_norm
+                    metrics.log(scalars, self.step)
+                if progress is not None:
+                    progress.update(1)
+                    progress.set_postfix(loss=f"{terms_sum['loss']:.3f}", sps=f"{global_batch / dt:.1f}")
+                out_of_time = budget > 0 and time.monotonic() - started >= budget
+                finishing = self.step >= cfg.max_steps or out_of_time or stop.requested
+                if self.step % cfg.val_every == 0 or finishing:
+                    last_val = self.validate()
+                    metrics.log(last_val, self.step)
+                    self.history.append({"step": self.step, **last_val})
+                is_best = self._is_best(last_val) if (self.step % cfg.val_every == 0 or finishing) else False
+                if self.step % cfg.checkpoint_every == 0 or finishing or is_best:
+                    self.save_checkpoint(mark_best=is_best)
+                if stop.requested:
+                    stopped_by = "signal"
+                    break
+                if out_of_time:
+                    stopped_by = "time_budget"
+                    break
+        if progress is not None:
+            progress.close()
+        metrics.close()
+        if self.world_size > 1:
+            dist.barrier()
+        summary = {"step": self.step, "stopped_by": stopped_by, **last_val}
+        log.info("training stopped at step %d (%s)", self.step, stopped_by)
+        return summary
+
+    def _is_best(self, values: dict[str, float]) -> bool:
+        metric = self.config.best_metric
+        value = values.get(metric)
+        if value is None or not math.isfinite(value):
+            return False
+        if value < self.best_value:
+            self.best_value = value
+            return True
+        return False
+
+    def _update_ema(self) -> None:
+        if self.ema is None:
+            return
+        decay = self.config.optim.ema_decay
+        with torch.no_grad():
+            for name, param in self.policy.named_parameters():
+                if name in self.ema:
+                    self.ema[name].lerp_(param.detach(), 1 - decay)
+
+    @contextlib.contextmanager
+    def _ema_weights(self):
+        """Swap the EMA weights in (validation and checkpoints of EMA runs use them)."""
+        if self.ema is None:
+            yield
+            return
+        params = dict(self.policy.named_parameters())
+        backup = {n: params[n].detach().clone() for n in self.ema}
+        with torch.no_grad():
+            for n, v in self.ema.items():
+                params[n].copy_(v)
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for n, v in backup.items():
+                    params[n].copy_(v)
+
+    # --- validation ---------------------------------------------------------------------
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """Loss terms and sampled-action errors on the held-out episodes (same samples every time)."""
+        if self.val_set is None or len(self.val_set) == 0:
+            return {}
+        cfg = self.config
+        size = cfg.optim.batch_size
+        n_batches = math.ceil(len(self.val_set) / size)
+        if cfg.val_batches:
+            n_batches = min(n_batches, cfg.val_batches)
+        # Spread the validation samples over the whole split, deterministically.
+        picks = np.linspace(0, len(self.val_set) - 1, num=min(len(self.val_set), n_batches * size)).round().astype(int)
+        totals: dict[str, float] = {}
+        count = 0
+        self.policy.eval()
+        with self._ema_weights():
+            for start in range(0, len(picks), size):
+                raw = collate_samples([self.val_set[int(i)] for i in picks[start : start + size]])
+                batch = self._prepare(raw, -1, 0, train=False)
+                b = len(batch["instruction"])
+                with self._autocast():
+                    terms = self.policy.compute_losses(batch)
+                    values = {f"val/{k}": float(v) * b for k, v in terms.items()}
+                    if cfg.val_sample_actions:
+                        pred = self.policy.predict_action(
+                            {k: v for k, v in batch.items() if k not in ("action", "sample_seeds")},
+                            generator=torch.Generator(device=self.device).manual_seed(cfg.seed),
+                        )
+                        for k, v in position_rotation_openness_errors(pred.float(), batch["action"].float()).items():
+                            values[f"val/{k}"] = float(v.sum())
+                for k, v in values.items():
+                    totals[k] = totals.get(k, 0.0) + v
+                count += b
+        self.policy.train()
+        return {k: v / count for k, v in totals.items()}
+
+    # --- checkpoints --------------------------------------------------------------------
+    def _state(self) -> dict[str, Any]:
+        return {
+            "step": self.step,
+            "samples_consumed": self.samples_consumed,
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "ema": self.ema,
+            "best_value": self.best_value,
+            "history": self.history,
+            "sampler": self.order.state_after(self.samples_consumed // self.world_size),
+            "rng": {
+                "python": random.getstate(),
+                "numpy": np.random.get_state(),
+                "torch": torch.get_rng_state(),
+                "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            },
+            "world_size": self.world_size,
+        }
+
+    def save_checkpoint(self, *, mark_best: bool = False) -> Path | None:
+        if not self.is_main:
+            return None
+        return ckpt.write_checkpoint(
+            self.out_dir, self.step, save_model=self.policy.save_pretrained,
+            train_config=self.config.to_dict(), state=self._state(), mark_best=mark_best,
+            keep_last=self.config.keep_last,
+        )
+
+    def _load_state(self, folder: Path) -> None:
+        from safetensors.torch import load_file
+
+        weights = load_file(str(folder / "model.safetensors"), device=str(self.device))
+        missing, unexpected = self.policy.load_state_dict(weights, strict=False)
+        missing = [k for k in missing if not k.startswith(("vision.backbone.", "language."))]
+        if missing or unexpected:
+            raise ValueError(f"checkpoint {folder} does not fit the model: missing {missing[:8]}, unexpected {unexpected[:8]}")
+        state = ckpt.load_training_state(folder, map_location=self.device)
+        if state.get("world_size", 1) != self.world_size:
+            log.warning("resuming a %d-process run with %d processes: the sample order changes",
+                        state.get("world_size", 1), self.world_size)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if state.get("ema") is not None:
+            self.ema = {k: v.to(self.device) for k, v in state["ema"].items()}
+        self.step = int(state["step"])
+        self.samples_consumed = int(state["samples_consumed"])
+        self.best_value = float(state.get("best_value", math.inf))
+        self.history = list(state.get("history", []))
+        rng = state["rng"]
+        random.setstate(rng["python"])
+        np.random.set_state(rng["numpy"])
+        torch.set_rng_state(rng["torch"].cpu())
+        if rng.get("cuda") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(rng["cuda"])
+        log.info("resumed from %s at step %d", folder, self.step)
+
+
+def _config_for_resume(config: TrainConfig, folder: Path) -> TrainConfig:
+    """The checkpoint's configuration with the run-control fields of ``config``; a model or
+    data configuration that differs from the checkpoint's is refused, naming the fields."""
+    saved = TrainConfig.from_dict(ckpt.read_checkpoint_config(folder)["train_config"])
+    differing = {f"model.{k}": v for k, v in saved.model.diff(config.model).items()}
+    for section in ("data", "optim"):
+        a, b = getattr(saved, section).__dict__, getattr(config, section).__dict__
+        differing.update({f"{section}.{k}": (a[k], b[k]) for k in a if a[k] != b[k] and k != "store"})
+    if differing:
+        lines = ", ".join(f"{k}: checkpoint {v[0]!r} vs given {v[1]!r}" for k, v in sorted(differing.items()))
+        raise ValueError(f"the configuration does not match checkpoint {folder}: {lines}")
+    run_fields = ("max_steps", "time_budget_minutes", "log_every", "val_every", "val_batches",
+                  "checkpoint_every", "keep_last", "progress", "wandb", "device")
+    merged = saved.to_dict()
+    for name in run_fields:
+        merged[name] = getattr(config, name)
+    merged["data"]["store"] = config.data.store or saved.data.store
+    return TrainConfig.from_dict(merged)
