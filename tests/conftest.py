@@ -23,7 +23,7 @@ def tiny_config(**overrides) -> PolicyConfig:
         backbone_weights="random", image_size=64, embedding_dim=48, num_heads=4, num_points=256,
         region_stride=4, region_size=16, region_dim=32, num_language_layers=1, num_history_layers=1,
         num_cross_layers=1, num_self_layers=1, num_head_layers=1, num_train_timesteps=10,
-        max_instruction_tokens=16, ffn_multiplier=2,
+        max_instruction_tokens=16, ffn_multiplier=2, position_schedule="squaredcos_cap_v2",
     )
     base.update(overrides)
     return PolicyConfig(**base)

@@ -78,6 +78,9 @@ def checkpoint_folder(path: str, *, best: bool = False) -> Path:
         if candidate.exists():
             return candidate.resolve()
         log.warning("%s has no checkpoints/best; using the last checkpoint", path)
+    folder = Path(path)
+    if (folder / "config.json").is_file() and (folder / "model.safetensors").is_file():
+        return folder.resolve()  # a saved policy (save_pretrained) or a checkpoint folder
     return resolve_checkpoint(path)
 
 
@@ -89,7 +92,8 @@ def _train_config(folder: Path) -> dict[str, Any]:
 def evaluate_metaworld(checkpoint: Path, *, tasks: list[str], episodes: int, seeds: list[int],
                        replan_every: int | None, workers: int, videos: int, video_dir: Path | None,
                        video_format: str, device: str, precision: str, sampler: str | None,
-                       num_inference_steps: int | None, progress: bool = True) -> dict[str, Any]:
+                       num_inference_steps: int | None, progress: bool = True,
+                       max_steps: int | None = None) -> dict[str, Any]:
     """Success of a checkpoint on Meta-World tasks; results in the report format."""
     from patchalign.envs.metaworld.rollout import EnvConfig, evaluate_task
     from patchalign.envs.metaworld.tasks import validate_task
@@ -117,6 +121,7 @@ def evaluate_metaworld(checkpoint: Path, *, tasks: list[str], episodes: int, see
                 nhist=int(model["num_history"]), horizon=horizon, replan_every=replan, workers=workers,
                 videos=videos if seed == seeds[0] else 0, video_dir=video_dir, video_format=video_format,
                 env_config=env_config, device=device, progress=progress,
+                **({"max_steps": max_steps} if max_steps else {}),
             )
             rates.append(float(out["success_rate"]))
             details.append(out)
@@ -140,7 +145,7 @@ def run_eval(args: argparse.Namespace) -> int:
             folder, tasks=tasks, episodes=args.episodes, seeds=seeds, replan_every=args.replan_every,
             workers=args.workers, videos=args.videos, video_dir=out / "videos" if args.videos else None,
             video_format=args.video_format, device=args.device, precision=args.precision,
-            sampler=args.sampler, num_inference_steps=args.num_inference_steps,
+            sampler=args.sampler, num_inference_steps=args.num_inference_steps, max_steps=args.max_steps,
         )
     elif args.benchmark == "rlbench":
         from patchalign.eval.rlbench import RLBenchEvalConfig, evaluate_rlbench
@@ -190,9 +195,17 @@ def register(subparsers) -> None:
     p.add_argument("--replan-every", type=int, help="env steps between predictions (default: horizon/2)")
     p.add_argument("--videos", type=int, default=0, help="record this many episodes per task")
     p.add_argument("--video-format", choices=("gif", "mp4"), default="gif")
+    p.add_argument("--max-steps", type=int, help="Meta-World: episode step limit (default 500)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     p.add_argument("--sampler", choices=("ddpm", "ddim"))
     p.add_argument("--num-inference-steps", type=int)
     p.add_argument("--dataset-dir", help="CALVIN: the data set split (its .hydra config builds the env)")
     p.set_defaults(func=run_eval)
+
+
+def main_eval_args(argv: list[str]) -> argparse.Namespace:
+    """Parse ``patchalign eval`` arguments (for Python callers and tests)."""
+    parser = argparse.ArgumentParser(prog="patchalign")
+    register(parser.add_subparsers(dest="command"))
+    return parser.parse_args(["eval", *argv])

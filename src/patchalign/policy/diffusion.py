@@ -9,6 +9,8 @@ The schedulers are diffusers'.
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 
@@ -23,6 +25,17 @@ class TrajectoryDiffusion:
         common = dict(num_train_timesteps=config.num_train_timesteps, prediction_type="epsilon", clip_sample=True)
         self.position = DDPMScheduler(beta_schedule=config.position_schedule, **common)
         self.rotation = DDPMScheduler(beta_schedule=config.rotation_schedule, **common)
+        for name, scheduler in (("position", self.position), ("rotation", self.rotation)):
+            remaining = float(scheduler.alphas_cumprod[-1])
+            if remaining > 0.5:
+                # diffusers' default betas are tuned for ~1000 steps: with few steps the last
+                # noisy sample still holds most of the signal, yet sampling starts from N(0, I).
+                warnings.warn(
+                    f"the {name} schedule {scheduler.config.beta_schedule!r} at {self.num_train_timesteps} "
+                    f"steps keeps alpha_bar_T = {remaining:.2f} of the signal at the last step; sampling "
+                    f"starts from pure noise. Consider 'squaredcos_cap_v2' or more steps.",
+                    stacklevel=2,
+                )
 
     def sample_timesteps(self, batch: int, device: torch.device, generator: torch.Generator | None = None) -> torch.Tensor:
         return torch.randint(0, self.num_train_timesteps, (batch,), device=device, generator=generator)
