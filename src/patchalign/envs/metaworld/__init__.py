@@ -1,0 +1,17 @@
+"""Meta-World (v3, MuJoCo) for patchalign: tasks, environment, demos, rollouts.
+
+- :mod:`.tasks`: the 50 task names, instructions, experts, the "medium" set
+  and the workspace crop.
+- :mod:`.env`: :class:`~.env.MetaWorldEnv`, a seeded environment whose
+  observations are the canonical per-frame dict (rgb, depth, world point
+  cloud, proprio, cameras).
+- :mod:`.controller`: tracks absolute target positions with Meta-World's
+  delta actions.
+- :mod:`.collect`: scripted-expert demonstrations into an ``EpisodeStore``.
+- :mod:`.rollout`: receding-horizon execution and evaluation of a policy.
+- :mod:`.seeds`: the disjoint seed spaces of collection and evaluation.
+- :mod:`.cli`: ``patchalign collect metaworld``.
+
+The extra is optional: this package imports metaworld (and mujoco) only
+inside the functions that use it.
+"""

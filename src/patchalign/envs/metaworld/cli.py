@@ -1,0 +1,118 @@
+"""``patchalign collect metaworld``: scripted-expert demonstrations into an episode store.
+
+Example::
+
+    patchalign collect metaworld --tasks medium --demos 10 --camera corner2 \\
+        --image-size 128 --out data/metaworld_medium --seed 0
+
+Re-running the same command after an interruption continues where it
+stopped (see :mod:`.collect`). Heavy imports (metaworld, mujoco, torch)
+happen inside :func:`run_collect`, so ``patchalign --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import logging
+import os
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+
+def register(subparsers: Any) -> None:
+    """Add ``collect`` with its ``metaworld`` sub-command."""
+    collect = subparsers.add_parser(
+        "collect",
+        help="record demonstrations in a simulator",
+        description="Record demonstrations in a simulator into an episode store.",
+    )
+    benchmarks = collect.add_subparsers(dest="benchmark", metavar="BENCHMARK")
+    collect.set_defaults(func=functools.partial(_print_help, collect))
+    mw = benchmarks.add_parser(
+        "metaworld",
+        help="Meta-World v3 scripted-expert demos",
+        description=(
+            "Run Meta-World's scripted experts with fresh, reproducible object layouts per episode "
+            "and keep the successful episodes (rgb, depth, workspace-cropped point cloud, proprio, "
+            "8-d pose targets, raw actions, cameras). Resumable: re-run to continue."
+        ),
+    )
+    mw.add_argument("--tasks", required=True, type=_task_list,
+                    help="comma-separated v3 task names, or 'medium' / 'all'")
+    mw.add_argument("--demos", type=int, default=10, help="successful demos per task (default 10)")
+    mw.add_argument("--camera", default=None, help="one camera (default corner2)")
+    mw.add_argument("--cameras", default=None, help="several cameras, comma-separated, e.g. corner2,topview")
+    mw.add_argument("--image-size", type=int, default=128, help="image height = width in pixels (default 128)")
+    mw.add_argument("--out", required=True, help="episode store folder (created, or resumed)")
+    mw.add_argument("--seed", type=int, default=0, help="base collection seed (default 0)")
+    mw.add_argument(
+        "--max-attempts-per-demo", type=int, default=5,
+        help="give up on a task after demos x this many expert runs (default 5)",
+    )
+    mw.add_argument("--render-quality", choices=("fast", "default"), default="fast",
+                    help="fast: no shadows/reflections/multisampling (default); default: the model's settings")
+    mw.add_argument("--steps-after-success", type=int, default=5,
+                    help="steps kept after the first success (default 5)")
+    mw.add_argument("--max-steps", type=int, default=500, help="episode limit in steps (default 500)")
+    mw.add_argument("--action-target", choices=("next_pose", "commanded"), default="next_pose",
+                    help="the 8-d action: next frame's pose (default) or the expert's commanded setpoint")
+    mw.add_argument("--no-progress", action="store_true", help="no progress bars")
+    mw.add_argument("--report", default=None, help="also write the per-task report as JSON to this file")
+    mw.set_defaults(func=run_collect)
+
+
+def run_collect(args: argparse.Namespace) -> int:
+    """Run the collection described by the parsed arguments; 0 when every task is complete."""
+    import torch
+
+    from patchalign.envs.metaworld.collect import CollectConfig, collect, parse_cameras
+    # Per-frame tensors are tiny: extra intra-op threads only contend.
+    torch.set_num_threads(1)
+    config = CollectConfig(
+        tasks=tuple(args.tasks),
+        demos=args.demos,
+        cameras=parse_cameras(args.camera, args.cameras),
+        image_size=args.image_size,
+        seed=args.seed,
+        max_attempts_per_demo=args.max_attempts_per_demo,
+        render_quality=args.render_quality,
+        steps_after_success=args.steps_after_success,
+        max_steps=args.max_steps,
+        action_target=args.action_target,
+    )
+    reports = collect(config, args.out, progress=not args.no_progress)
+    for report in reports:
+        print(report.summary())
+    if args.report:
+        _write_text_atomic(args.report, json.dumps([r.to_dict() for r in reports], indent=2))
+    incomplete = [r.task for r in reports if not r.complete]
+    if incomplete:
+        logger.error("incomplete tasks: %s", ", ".join(incomplete))
+        return 1
+    return 0
+
+
+def _task_list(spec: str) -> list[str]:
+    """argparse type of --tasks: a usage error (not a traceback) for unknown names."""
+    from patchalign.envs.metaworld.tasks import parse_task_list
+
+    try:
+        return parse_task_list(spec)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
+
+
+def _print_help(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """``patchalign collect`` without a benchmark: say which exist."""
+    parser.print_help()
+    return 2
+
+
+def _write_text_atomic(path: str, text: str) -> None:
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as handle:
+        handle.write(text)
+    os.replace(tmp, path)

@@ -1,0 +1,495 @@
+"""Closed-loop evaluation on Meta-World: receding-horizon execution of a pose predictor.
+
+A predictor is anything with the interface of
+``PatchAlignPolicy.predict_action``: it takes a batch in the layout of
+docs/contracts.md (``rgb`` float in [0, 1] ``(B, ncam, 3, H, W)``, ``pcd``
+``(B, ncam, 3, H, W)``, ``instruction`` list of B str, ``gripper_history``
+``(B, nhist, 8)``, ``task``) and returns ``(B, L, 8)`` absolute target
+poses (xyz, quaternion xyzw, openness) as a tensor or an array.
+
+Execution (method.md §5, trajectory mode: "predict L future poses ...
+executed step by step", here in receding horizon): every ``replan_every`` env
+steps the predictor is asked for a plan of ``horizon`` poses, and the
+:class:`~.controller.PositionController` tracks the plan's positions one by
+one, ``steps_per_waypoint`` env steps each. Only the frames the predictor
+sees are rendered (and, with videos, every frame).
+
+An episode counts as a success at the first step where Meta-World reports
+``info["success"]``; it then ends. Evaluation seeds come from
+:func:`~.seeds.episode_seed` with purpose ``"eval"``, never overlapping the
+demonstration seeds.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from patchalign.envs.metaworld.controller import PositionController
+from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, PROPRIO_DIM, MetaWorldEnv
+from patchalign.envs.metaworld.seeds import episode_seed
+from patchalign.envs.metaworld.tasks import validate_task
+
+logger = logging.getLogger(__name__)
+
+Predictor = Callable[[dict[str, Any]], Any]
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """How a predictor is executed (see the module docstring).
+
+    Attributes:
+        nhist: gripper states in ``gripper_history`` (current one last).
+        horizon: poses the predictor returns per call (L).
+        replan_every: env steps between predictor calls; at most
+            ``horizon * steps_per_waypoint``.
+        steps_per_waypoint: env steps spent tracking each planned pose.
+        max_steps: episode length limit (Meta-World's is 500).
+        device: torch device the batch tensors are put on.
+    """
+
+    nhist: int
+    horizon: int
+    replan_every: int
+    steps_per_waypoint: int = 1
+    max_steps: int = MAX_EPISODE_STEPS
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        for name in ("nhist", "horizon", "replan_every", "steps_per_waypoint", "max_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"RolloutConfig.{name} must be a positive int, got {value!r}")
+        if self.replan_every > self.horizon * self.steps_per_waypoint:
+            raise ValueError(
+                f"RolloutConfig.replan_every={self.replan_every} exceeds the plan's length "
+                f"horizon * steps_per_waypoint = {self.horizon * self.steps_per_waypoint} steps"
+            )
+        if self.max_steps > MAX_EPISODE_STEPS:
+            raise ValueError(f"RolloutConfig.max_steps must be <= {MAX_EPISODE_STEPS} (Meta-World's limit), got {self.max_steps}")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """How the evaluation env renders (the same fields as :class:`MetaWorldEnv`)."""
+
+    cameras: tuple[str, ...] = ("corner2",)
+    image_size: int | tuple[int, int] = 128
+    render_quality: str = "fast"
+
+    def make(self, task: str, *, max_steps: int) -> MetaWorldEnv:
+        return MetaWorldEnv(
+            task,
+            seed=0,
+            cameras=self.cameras,
+            image_size=self.image_size,
+            render_quality=self.render_quality,
+            max_steps=max_steps,
+        )
+
+
+# ------------------------------------------------------------------ batches
+def history_from_states(states: Sequence[np.ndarray], nhist: int) -> np.ndarray:
+    """The last ``nhist`` states, oldest first, padded by repeating the first state.
+
+    Args:
+        states: proprio states ``(8,)`` of the episode so far, oldest first.
+        nhist: window length.
+
+    Returns:
+        ``(nhist, 8)`` float32.
+    """
+    if not states:
+        raise ValueError("history_from_states needs at least one state")
+    window = list(states)[-nhist:]
+    window = [window[0]] * (nhist - len(window)) + window
+    return np.stack(window).astype(np.float32)
+
+
+def make_batch(obs: dict[str, np.ndarray], history: np.ndarray, instruction: str, task: str, device: str = "cpu") -> dict[str, Any]:
+    """A batch of one (B = 1) from an observation, in the layout of docs/contracts.md.
+
+    Args:
+        obs: observation with ``rgb (ncam, 3, H, W)`` uint8 and ``pcd (ncam, 3, H, W)``.
+        history: ``(nhist, 8)`` gripper states, current last.
+        instruction, task: the episode's instruction and task name.
+        device: torch device of the tensors.
+
+    Returns:
+        ``{"rgb": (1, ncam, 3, H, W) float32 in [0, 1], "pcd": (1, ncam, 3, H, W),
+        "instruction": [str], "gripper_history": (1, nhist, 8), "task": [str]}``.
+    """
+    import torch
+
+    return {
+        "rgb": (torch.from_numpy(obs["rgb"]).to(device=device, dtype=torch.float32) / 255.0).unsqueeze(0),
+        "pcd": torch.from_numpy(obs["pcd"]).to(device).unsqueeze(0),
+        "instruction": [instruction],
+        "gripper_history": torch.from_numpy(history).to(device).unsqueeze(0),
+        "task": [task],
+    }
+
+
+def plan_from_prediction(prediction: Any, horizon: int) -> np.ndarray:
+    """Check a predictor's output and return the plan of the one batch element.
+
+    Args:
+        prediction: ``(1, L, 8)`` tensor or array of absolute poses.
+        horizon: the expected L.
+
+    Returns:
+        ``(L, 8)`` float64.
+
+    Raises:
+        ValueError: for a wrong shape or non-finite values.
+    """
+    if hasattr(prediction, "detach"):
+        prediction = prediction.detach().cpu().numpy()
+    plan = np.asarray(prediction, dtype=np.float64)
+    if plan.shape != (1, horizon, PROPRIO_DIM):
+        raise ValueError(
+            f"the predictor must return (B=1, L={horizon}, 8) poses [xyz, quat xyzw, openness], got shape {plan.shape}"
+        )
+    if not np.isfinite(plan).all():
+        raise ValueError("the predictor returned non-finite poses")
+    return plan[0]
+
+
+# ------------------------------------------------------------------ episodes
+def run_episode(
+    task: str,
+    predictor: Predictor,
+    *,
+    seed: int,
+    nhist: int,
+    horizon: int,
+    replan_every: int,
+    max_steps: int = MAX_EPISODE_STEPS,
+    record_video: bool = False,
+    steps_per_waypoint: int = 1,
+    controller: PositionController | None = None,
+    env: MetaWorldEnv | None = None,
+    env_config: EnvConfig | None = None,
+    device: str = "cpu",
+) -> dict[str, Any]:
+    """Run one closed-loop episode.
+
+    Args:
+        task: Meta-World task name.
+        predictor: ``predictor(batch) -> (1, L, 8)`` poses (module docstring).
+            If it has a ``reset()`` method it is called before the episode.
+        seed: the env seed of this episode (e.g. ``episode_seed("eval", s, i)``).
+        nhist, horizon, replan_every, max_steps, steps_per_waypoint, device:
+            see :class:`RolloutConfig`.
+        record_video: keep the first camera's frame of every step.
+        controller: tracks the planned positions; default gains if ``None``.
+        env: an env of ``task`` to reuse (its cameras are the policy's input);
+            one is built from ``env_config`` (and closed) when ``None``.
+        env_config: cameras, image size, render quality of a new env.
+
+    Returns:
+        ``{"task", "seed", "success" (bool), "steps" (env steps taken),
+        "success_step" (step index of the success or None), "predictions"
+        (predictor calls)}``, plus ``"frames"`` ``(T, H, W, 3)`` uint8 when
+        ``record_video``.
+    """
+    validate_task(task)
+    config = RolloutConfig(
+        nhist=nhist,
+        horizon=horizon,
+        replan_every=replan_every,
+        steps_per_waypoint=steps_per_waypoint,
+        max_steps=max_steps,
+        device=device,
+    )
+    controller = controller or PositionController()
+    own_env = env is None
+    if env is None:
+        env = (env_config or EnvConfig()).make(task, max_steps=max_steps)
+    elif env.task != task:
+        raise ValueError(f"the env given is for task {env.task!r}, not {task!r}")
+    try:
+        return _run(env, predictor, seed=seed, config=config, controller=controller, record_video=record_video)
+    finally:
+        if own_env:
+            env.close()
+
+
+def _run(
+    env: MetaWorldEnv,
+    predictor: Predictor,
+    *,
+    seed: int,
+    config: RolloutConfig,
+    controller: PositionController,
+    record_video: bool,
+) -> dict[str, Any]:
+    reset = getattr(predictor, "reset", None)
+    if callable(reset):
+        reset()
+    max_steps = min(config.max_steps, env.max_steps)
+    obs = env.reset(seed=seed)
+    states: deque[np.ndarray] = deque([obs["proprio"]], maxlen=config.nhist)
+    frames = [obs["rgb"][0].transpose(1, 2, 0)] if record_video else []
+    steps, predictions, success_step = 0, 0, None
+    while steps < max_steps and success_step is None:
+        if "rgb" not in obs:
+            obs = env.observe()
+        batch = make_batch(obs, history_from_states(list(states), config.nhist), env.instruction, env.task, config.device)
+        plan = plan_from_prediction(predictor(batch), config.horizon)
+        predictions += 1
+        for i in range(config.replan_every):
+            target = plan[i // config.steps_per_waypoint]
+            action = controller(env.tcp_setpoint, target[:3], target[7])
+            # Render only what the predictor (next call) or the video will see.
+            render = record_video or i == config.replan_every - 1
+            obs, _, success, truncated = env.step(action, render=render)
+            steps += 1
+            states.append(obs["proprio"])
+            if record_video:
+                frames.append(obs["rgb"][0].transpose(1, 2, 0))
+            if success:
+                success_step = steps - 1
+                break
+            if truncated or steps >= max_steps:
+                break
+    result: dict[str, Any] = {
+        "task": env.task,
+        "seed": int(seed),
+        "success": success_step is not None,
+        "steps": steps,
+        "success_step": success_step,
+        "predictions": predictions,
+    }
+    if record_video:
+        result["frames"] = np.stack(frames)
+    return result
+
+
+# ------------------------------------------------------------------ evaluation
+@dataclass
+class TaskEvaluation:
+    """Results of :func:`evaluate_task`."""
+
+    task: str
+    episodes: int
+    successes: int
+    success_rate: float
+    seeds: list[int]
+    steps: list[int]
+    success_steps: list[int | None]
+    videos: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def evaluate_task(
+    predictor_factory: Callable[[], Predictor],
+    task: str,
+    *,
+    episodes: int,
+    seed: int,
+    nhist: int,
+    horizon: int,
+    replan_every: int,
+    workers: int = 1,
+    max_steps: int = MAX_EPISODE_STEPS,
+    steps_per_waypoint: int = 1,
+    videos: int = 0,
+    video_dir: str | os.PathLike | None = None,
+    video_format: str = "gif",
+    env_config: EnvConfig | None = None,
+    controller: PositionController | None = None,
+    device: str = "cpu",
+    torch_threads: int | None = 1,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Success rate of a predictor on ``episodes`` evaluation episodes of one task.
+
+    Args:
+        predictor_factory: builds the predictor; called once per worker
+            process (must be picklable when ``workers > 1``: a module-level
+            function, a ``functools.partial`` of one, or a picklable object).
+        task: Meta-World task name.
+        episodes: number of episodes; episode i uses
+            ``episode_seed("eval", seed, i)``.
+        seed: base evaluation seed.
+        nhist, horizon, replan_every, max_steps, steps_per_waypoint, device:
+            see :class:`RolloutConfig`.
+        workers: processes running episodes in parallel (1 = in this process).
+            Workers are started with "forkserver" (or "spawn"), never "fork",
+            so no OpenGL or torch state is inherited.
+        videos: record the first ``videos`` episodes into ``video_dir``.
+        video_format: ``"gif"`` or ``"mp4"``.
+        env_config: cameras, image size and render quality.
+        controller: position controller (default gains if ``None``).
+        torch_threads: ``torch.set_num_threads`` in each worker process
+            (None leaves torch's default).
+        progress: show a progress bar.
+
+    Returns:
+        :meth:`TaskEvaluation.to_dict`: task, episodes, successes,
+        success_rate, seeds, steps, success_steps, videos (paths).
+    """
+    validate_task(task)
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive int, got {episodes!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    if videos and video_dir is None:
+        raise ValueError("videos > 0 needs a video_dir")
+    if video_format not in ("gif", "mp4"):
+        raise ValueError(f"video_format must be 'gif' or 'mp4', got {video_format!r}")
+    # Validate the execution settings once, here, rather than in every worker.
+    RolloutConfig(nhist=nhist, horizon=horizon, replan_every=replan_every,
+                  steps_per_waypoint=steps_per_waypoint, max_steps=max_steps, device=device)
+    job = _EpisodeJob(
+        task=task,
+        nhist=nhist,
+        horizon=horizon,
+        replan_every=replan_every,
+        max_steps=max_steps,
+        steps_per_waypoint=steps_per_waypoint,
+        env_config=env_config or EnvConfig(),
+        controller=controller or PositionController(),
+        device=device,
+    )
+    seeds = [episode_seed("eval", seed, i) for i in range(episodes)]
+    record = [i < videos for i in range(episodes)]
+    if workers == 1:
+        results = _evaluate_here(predictor_factory, job, seeds, record, progress)
+    else:
+        results = _evaluate_in_workers(predictor_factory, job, seeds, record, workers, torch_threads, progress)
+    paths = _save_videos(results, task, video_dir, video_format) if videos else []
+    successes = sum(bool(r["success"]) for r in results)
+    return TaskEvaluation(
+        task=task,
+        episodes=episodes,
+        successes=successes,
+        success_rate=successes / episodes,
+        seeds=seeds,
+        steps=[int(r["steps"]) for r in results],
+        success_steps=[r["success_step"] for r in results],
+        videos=paths,
+    ).to_dict()
+
+
+@dataclass(frozen=True)
+class _EpisodeJob:
+    """Everything a worker needs to run episodes of one task (picklable)."""
+
+    task: str
+    nhist: int
+    horizon: int
+    replan_every: int
+    max_steps: int
+    steps_per_waypoint: int
+    env_config: EnvConfig
+    controller: PositionController
+    device: str
+
+    def run(self, env: MetaWorldEnv, predictor: Predictor, seed: int, record_video: bool) -> dict[str, Any]:
+        return run_episode(
+            self.task,
+            predictor,
+            seed=seed,
+            nhist=self.nhist,
+            horizon=self.horizon,
+            replan_every=self.replan_every,
+            max_steps=self.max_steps,
+            record_video=record_video,
+            steps_per_waypoint=self.steps_per_waypoint,
+            controller=self.controller,
+            env=env,
+            device=self.device,
+        )
+
+
+def _progress(total: int, task: str, enabled: bool) -> Any:
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=f"eval {task}", unit="ep", disable=not enabled)
+
+
+def _evaluate_here(
+    factory: Callable[[], Predictor], job: _EpisodeJob, seeds: list[int], record: list[bool], progress: bool
+) -> list[dict[str, Any]]:
+    predictor = factory()
+    results = []
+    with job.env_config.make(job.task, max_steps=job.max_steps) as env, _progress(len(seeds), job.task, progress) as bar:
+        for env_seed, rec in zip(seeds, record):
+            results.append(job.run(env, predictor, env_seed, rec))
+            bar.update(1)
+            bar.set_postfix(success=sum(r["success"] for r in results))
+    return results
+
+
+# Per-worker state: built once by the initializer, used by every episode of that worker.
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(factory: Callable[[], Predictor], job: _EpisodeJob, torch_threads: int | None) -> None:
+    from patchalign.envs.rendering import ensure_gl_backend
+
+    ensure_gl_backend()
+    if torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(torch_threads)
+    _WORKER["job"] = job
+    _WORKER["predictor"] = factory()
+    _WORKER["env"] = job.env_config.make(job.task, max_steps=job.max_steps)
+
+
+def _worker_episode(env_seed: int, record_video: bool) -> dict[str, Any]:
+    job: _EpisodeJob = _WORKER["job"]
+    return job.run(_WORKER["env"], _WORKER["predictor"], env_seed, record_video)
+
+
+def _evaluate_in_workers(
+    factory: Callable[[], Predictor],
+    job: _EpisodeJob,
+    seeds: list[int],
+    record: list[bool],
+    workers: int,
+    torch_threads: int | None,
+    progress: bool,
+) -> list[dict[str, Any]]:
+    methods = multiprocessing.get_all_start_methods()
+    context = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    workers = min(workers, len(seeds))
+    results: list[dict[str, Any] | None] = [None] * len(seeds)
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=context, initializer=_init_worker, initargs=(factory, job, torch_threads)
+    ) as pool, _progress(len(seeds), job.task, progress) as bar:
+        futures = {pool.submit(_worker_episode, s, rec): i for i, (s, rec) in enumerate(zip(seeds, record))}
+        for future in as_completed(futures):
+            results[futures[future]] = future.result()
+            bar.update(1)
+    return [r for r in results if r is not None]
+
+
+def _save_videos(results: list[dict[str, Any]], task: str, video_dir: str | os.PathLike | None, fmt: str) -> list[str]:
+    from patchalign.envs.video import save_video
+
+    assert video_dir is not None
+    paths = []
+    for index, result in enumerate(results):
+        frames = result.pop("frames", None)
+        if frames is None:
+            continue
+        outcome = "success" if result["success"] else "failure"
+        name = f"{task}_ep{index:03d}_seed{result['seed']}_{outcome}.{fmt}"
+        # Meta-World runs at 80 Hz; a 20 fps video plays 4x slower, easier to follow.
+        paths.append(str(save_video(frames, Path(video_dir) / name, fps=20)))
+    return paths

@@ -1,0 +1,299 @@
+"""``patchalign ablate``: train and evaluate every fusion variant on the same data, seeds and budget.
+
+    patchalign ablate --benchmark metaworld --tasks coffee-push-v3,push-wall-v3 \\
+        --variants patchalign,baseline,patch_grid,global_token,global_injection \\
+        --seeds 0,1,2 --budget-minutes 20 --out runs/ablation
+
+For each (variant, seed) it trains the preset (default ``metaworld_cpu``) with
+``model.fusion=variant`` and ``seed=seed`` for the same budget (minutes of training, or
+``--max-steps``), then evaluates with evaluation seed = seed. Finished (variant, seed) pairs
+are never rerun: training resumes from ``checkpoints/last`` and a finished evaluation's
+``results.json`` is reused. Outputs in ``--out``:
+
+- ``results.json``: per variant, per seed, per task success rates, and the aggregates;
+- ``table3.md``: the paper's Table III layout (variant, representation, fusion, mean ± std over
+  seeds, difference to PatchAlign); ``table1.md``: per-task success per variant (Table I);
+- ``per_task.png`` (bars per task and variant) and ``validation.png`` (validation curves).
+
+``--benchmark offline`` evaluates on the held-out episodes of the store instead of rollouts:
+a sample counts as a success when its sampled position is within ``--success-cm`` of the
+target and the openness is right (a proxy for stores without a simulator, e.g. RLBench or the
+synthetic smoke store).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from patchalign.eval.report import population_std
+
+log = logging.getLogger(__name__)
+
+VARIANT_ROWS = {
+    "baseline": ("3DDA baseline", "none", "none (RGB tokens only)"),
+    "patch_grid": ("Ex0 patch grid", "fixed 8×8 pixel windows", "per-patch PointNet feature concatenated"),
+    "global_token": ("Ex1 global token", "FPS + kNN regions", "max-pooled feature as one token at the gripper"),
+    "global_injection": ("Ex2 global injection", "FPS + kNN regions", "pooled feature into the action expert"),
+    "patchalign": ("PatchAlign", "FPS + kNN regions", "nearest-region concatenation per patch"),
+}
+PAPER_RLBENCH_MEANS = {"baseline": 78.4, "patch_grid": 85.3, "global_token": 78.2, "global_injection": 80.6,
+                       "patchalign": 88.7}
+
+
+def _atomic_json(path: Path, data: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    tmp.replace(path)
+
+
+def train_run(preset: str, store: Path, run_dir: Path, fusion: str, seed: int, *, minutes: float,
+              max_steps: int | None, overrides: list[str]) -> dict[str, Any]:
+    """Train one (variant, seed); resumes an interrupted run, skips a finished one."""
+    from patchalign.train.checkpoint import resolve_checkpoint
+    from patchalign.train.config import apply_overrides, load_preset
+    from patchalign.train.trainer import Trainer
+
+    done = run_dir / "train_summary.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    sets = [f"data.store={json.dumps(str(store))}", f"model.fusion={json.dumps(fusion)}", f"seed={seed}",
+            "progress=false", *overrides]
+    if minutes:
+        sets.append(f"time_budget_minutes={minutes}")
+    if max_steps:
+        sets.append(f"max_steps={max_steps}")
+    config = apply_overrides(load_preset(preset), sets)
+    try:
+        resume = resolve_checkpoint(run_dir)
+    except FileNotFoundError:
+        resume = None
+    summary = Trainer(config, run_dir, resume=resume).fit()
+    if summary.get("stopped_by") != "signal":
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _atomic_json(done, summary)
+    return summary
+
+
+def evaluate_offline(checkpoint: Path, *, seed: int, success_cm: float, max_samples: int = 64) -> dict[str, Any]:
+    """Proxy success on the held-out episodes of the store a checkpoint was trained on."""
+    import numpy as np
+    import torch
+
+    from patchalign.data import EpisodeDataset, EpisodeStore, collate_samples, split_episodes
+    from patchalign.policy.modeling import PatchAlignPolicy
+    from patchalign.train.config import TrainConfig
+    from patchalign.train.feature_cache import sampler_config_for
+    from patchalign.train.trainer import position_rotation_openness_errors
+
+    meta = json.loads((checkpoint / "config.json").read_text())
+    config = TrainConfig.from_dict(meta["train_config"])
+    store = EpisodeStore.open(config.data.store)
+    _, val_ids = split_episodes(store, config.data.val_fraction or 0.25, config.data.split_seed)
+    dataset = EpisodeDataset(store, sampler_config_for(config), val_ids)
+    policy = PatchAlignPolicy.from_pretrained(checkpoint).eval()
+    picks = np.linspace(0, len(dataset) - 1, num=min(len(dataset), max_samples)).round().astype(int)
+    per_task: dict[str, list[float]] = {}
+    generator = torch.Generator().manual_seed(seed)
+    for start in range(0, len(picks), 16):
+        batch = collate_samples([dataset[int(i)] for i in picks[start : start + 16]])
+        observation = {k: v for k, v in batch.items() if k != "action"}
+        pred = policy.predict_action(observation, generator=generator)
+        errors = position_rotation_openness_errors(pred, batch["action"])
+        ok = (errors["position_error_cm"] < success_cm) & (errors["openness_accuracy"] == 1.0)
+        for task, success in zip(batch["task"], ok.tolist()):
+            per_task.setdefault(task, []).append(float(success))
+    return {
+        "benchmark": "offline", "checkpoint": str(checkpoint), "seeds": [seed],
+        "tasks": {t: {"successes": [sum(v) / len(v)], "episodes": len(v)} for t, v in sorted(per_task.items())},
+        "meta": {"success_cm": success_cm, "samples": int(len(picks))},
+    }
+
+
+def combine(runs: dict[str, dict[int, dict[str, Any]]], tasks: list[str]) -> dict[str, Any]:
+    """``{variant: {seed: eval results}}`` -> per-variant per-task per-seed rates and aggregates."""
+    out: dict[str, Any] = {"tasks": tasks, "variants": {}}
+    for variant, by_seed in runs.items():
+        seeds = sorted(by_seed)
+        per_task = {t: [float(by_seed[s]["tasks"][t]["successes"][0]) for s in seeds] for t in tasks}
+        per_seed_mean = [sum(per_task[t][i] for t in tasks) / len(tasks) for i in range(len(seeds))]
+        out["variants"][variant] = {
+            "seeds": seeds,
+            "per_task": per_task,
+            "per_task_mean": {t: sum(v) / len(v) for t, v in per_task.items()},
+            "per_seed_mean": per_seed_mean,
+            "mean": sum(per_seed_mean) / len(per_seed_mean),
+            "std": population_std(per_seed_mean),
+        }
+    return out
+
+
+def table3(results: dict[str, Any]) -> str:
+    """The paper's Table III layout, from :func:`combine` output (percent)."""
+    variants = results["variants"]
+    ref = variants.get("patchalign", {}).get("mean")
+    lines = ["| Variant | Representation | Fusion | Success (%) | Δ vs PatchAlign | paper (RLBench) |",
+             "|---|---|---|---|---|---|"]
+    for name in VARIANT_ROWS:
+        if name not in variants:
+            continue
+        label, representation, fusion = VARIANT_ROWS[name]
+        v = variants[name]
+        delta = "—" if ref is None or name == "patchalign" else f"{100 * (v['mean'] - ref):+.1f}"
+        lines.append(f"| {label} | {representation} | {fusion} | {100 * v['mean']:.1f} ± {100 * v['std']:.1f} "
+                     f"| {delta} | {PAPER_RLBENCH_MEANS[name]:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def table1(results: dict[str, Any]) -> str:
+    """Per-task success per variant (the paper's Table I layout), percent."""
+    names = [n for n in VARIANT_ROWS if n in results["variants"]]
+    lines = ["| Task | " + " | ".join(VARIANT_ROWS[n][0] for n in names) + " |", "|---" * (len(names) + 1) + "|"]
+    for task in results["tasks"]:
+        cells = [f"{100 * results['variants'][n]['per_task_mean'][task]:.1f}" for n in names]
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    lines.append("| **mean** | " + " | ".join(f"**{100 * results['variants'][n]['mean']:.1f}**" for n in names) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(results: dict[str, Any], run_dirs: dict[str, dict[int, Path]], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    names = [n for n in VARIANT_ROWS if n in results["variants"]]
+    tasks = results["tasks"]
+    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(tasks) + 2), 4))
+    width = 0.8 / max(1, len(names))
+    x = np.arange(len(tasks))
+    for i, name in enumerate(names):
+        v = results["variants"][name]
+        means = [100 * v["per_task_mean"][t] for t in tasks]
+        stds = [100 * population_std(v["per_task"][t]) for t in tasks]
+        ax.bar(x + (i - (len(names) - 1) / 2) * width, means, width, yerr=stds, capsize=2, label=VARIANT_ROWS[name][0])
+    ax.set_xticks(x, tasks, rotation=20, ha="right")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title("success per task and variant (mean ± std over seeds)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "per_task.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name in names:
+        for seed, run_dir in sorted(run_dirs[name].items()):
+            steps, values = [], []
+            path = run_dir / "metrics.jsonl"
+            if path.is_file():
+                for line in path.read_text().splitlines():
+                    row = json.loads(line)
+                    if "val/position_error_cm" in row:
+                        steps.append(row["step"])
+                        values.append(row["val/position_error_cm"])
+            if steps:
+                ax.plot(steps, values, marker="o", label=f"{VARIANT_ROWS[name][0]} (seed {seed})")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("validation position error (cm)")
+    ax.set_title("validation curves")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "validation.png", dpi=120)
+    plt.close(fig)
+
+
+def run_ablation(args: argparse.Namespace) -> int:
+    from patchalign.policy.configuration import FUSION_VARIANTS
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    variants = [v for v in args.variants.split(",") if v]
+    unknown = [v for v in variants if v not in FUSION_VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown variant(s) {unknown}; choose from {', '.join(FUSION_VARIANTS)}")
+    seeds = [int(s) for s in str(args.seeds).split(",") if s != ""]
+    tasks = [t for t in (args.tasks or "").split(",") if t]
+    store = Path(args.data) if args.data else out / "data"
+    if args.benchmark == "metaworld":
+        if not tasks:
+            raise SystemExit("--tasks is required for Meta-World")
+        from patchalign.envs.metaworld.collect import CollectConfig, collect
+
+        if not args.data:
+            collect(CollectConfig(tasks=tuple(tasks), demos=args.demos, seed=0), store, progress=False)
+    elif not args.data:
+        from patchalign.data import make_synthetic_store
+        from patchalign.train.config import load_preset
+
+        if not (store / "store.json").exists():
+            make_synthetic_store(store, episodes=8, image_size=load_preset(args.preset).model.image_size, seed=0,
+                                 mode="keyframe")
+    started = time.monotonic()
+    evals: dict[str, dict[int, dict[str, Any]]] = {}
+    run_dirs: dict[str, dict[int, Path]] = {}
+    for variant in variants:
+        for seed in seeds:
+            run_dir = out / variant / f"seed{seed}"
+            run_dirs.setdefault(variant, {})[seed] = run_dir
+            train_run(args.preset, store, run_dir, variant, seed, minutes=args.budget_minutes,
+                      max_steps=args.max_steps, overrides=args.set or [])
+            result_path = run_dir / "eval" / "results.json"
+            if result_path.is_file():
+                evals.setdefault(variant, {})[seed] = json.loads(result_path.read_text())
+                continue
+            checkpoint = (run_dir / "checkpoints" / "last").resolve()
+            if args.benchmark == "metaworld":
+                from patchalign.eval.cli import evaluate_metaworld
+
+                result = evaluate_metaworld(checkpoint, tasks=tasks, episodes=args.episodes, seeds=[seed],
+                                            replan_every=None, workers=args.workers, videos=0, video_dir=None,
+                                            video_format="gif", device="cpu", precision=args.precision,
+                                            sampler=None, num_inference_steps=None, progress=False)
+            else:
+                result = evaluate_offline(checkpoint, seed=seed, success_cm=args.success_cm)
+            from patchalign.eval.report import write_report
+
+            write_report(result, run_dir / "eval", title=f"{variant} seed {seed}")
+            evals.setdefault(variant, {})[seed] = result
+    if not tasks:
+        tasks = sorted(next(iter(next(iter(evals.values())).values()))["tasks"])
+    results = combine(evals, tasks)
+    results["meta"] = {"benchmark": args.benchmark, "preset": args.preset, "budget_minutes": args.budget_minutes,
+                       "max_steps": args.max_steps, "episodes": args.episodes, "seeds": seeds,
+                       "store": str(store), "wall_minutes_this_call": round((time.monotonic() - started) / 60, 1)}
+    _atomic_json(out / "results.json", results)
+    (out / "table3.md").write_text(table3(results))
+    (out / "table1.md").write_text(table1(results))
+    plot(results, run_dirs, out)
+    print(table3(results))
+    print(table1(results))
+    print(f"wrote {out / 'results.json'}, table3.md, table1.md, per_task.png, validation.png")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("ablate", help="train + evaluate every fusion variant (paper Table III)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--benchmark", choices=("metaworld", "offline"), default="metaworld")
+    p.add_argument("--tasks", help="comma-separated tasks (Meta-World)")
+    p.add_argument("--variants", default="patchalign,baseline,patch_grid,global_token,global_injection")
+    p.add_argument("--seeds", default="0")
+    p.add_argument("--budget-minutes", type=float, default=0.0, help="training minutes per (variant, seed)")
+    p.add_argument("--max-steps", type=int, help="training steps per (variant, seed)")
+    p.add_argument("--preset", default="metaworld_cpu")
+    p.add_argument("--data", help="an existing episode store (default: collect/generate into OUT/data)")
+    p.add_argument("--demos", type=int, default=10, help="Meta-World demos per task when collecting")
+    p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task and seed")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
+    p.add_argument("--success-cm", type=float, default=3.0, help="offline benchmark: success radius")
+    p.add_argument("--out", required=True)
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE")
+    p.set_defaults(func=run_ablation)
+

@@ -1,0 +1,48 @@
+"""The ablation runner on the smoke preset: files, consistent numbers, resumability."""
+
+import json
+
+import pytest
+
+from patchalign.cli import main
+from patchalign.eval.ablate import combine, table1, table3
+
+
+def test_table_means_are_the_per_task_means():
+    evals = {
+        "patchalign": {0: {"tasks": {"a": {"successes": [1.0]}, "b": {"successes": [0.5]}}},
+                       1: {"tasks": {"a": {"successes": [0.5]}, "b": {"successes": [0.0]}}}},
+        "baseline": {0: {"tasks": {"a": {"successes": [0.0]}, "b": {"successes": [0.5]}}},
+                     1: {"tasks": {"a": {"successes": [0.0]}, "b": {"successes": [0.5]}}}},
+    }
+    results = combine(evals, ["a", "b"])
+    pa = results["variants"]["patchalign"]
+    assert pa["per_task_mean"] == {"a": 0.75, "b": 0.25}
+    assert pa["per_seed_mean"] == [0.75, 0.25] and pa["mean"] == 0.5 and pa["std"] == 0.25
+    t3 = table3(results)
+    assert "| PatchAlign |" in t3 and "50.0 ± 25.0" in t3 and "| 3DDA baseline |" in t3 and "-25.0" in t3
+    assert "| a | 75.0 | 0.0 |" in table1(results).replace("| a | 0.0 | 75.0 |", "| a | 75.0 | 0.0 |")
+
+
+@pytest.mark.slow
+def test_smoke_ablation_two_variants_one_seed_resumes(tmp_path):
+    out = tmp_path / "ablation"
+    argv = ["ablate", "--benchmark", "offline", "--preset", "smoke", "--variants", "patchalign,baseline",
+            "--seeds", "0", "--max-steps", "4", "--out", str(out), "--set", "val_every=2"]
+    assert main(argv) == 0
+    results = json.loads((out / "results.json").read_text())
+    for name in ("patchalign", "baseline"):
+        v = results["variants"][name]
+        tasks = results["tasks"]
+        assert v["mean"] == pytest.approx(sum(v["per_task_mean"][t] for t in tasks) / len(tasks))
+        run = json.loads((out / name / "seed0" / "eval" / "results.json").read_text())
+        for t in tasks:
+            assert v["per_task"][t] == run["tasks"][t]["successes"]
+    for f in ("table3.md", "table1.md", "per_task.png", "validation.png"):
+        assert (out / f).stat().st_size > 0
+    assert f"{100 * results['variants']['baseline']['mean']:.1f}" in (out / "table3.md").read_text()
+    stamp = (out / "patchalign" / "seed0" / "train_summary.json").stat().st_mtime_ns
+    ckpts = sorted(p.name for p in (out / "patchalign" / "seed0" / "checkpoints").iterdir())
+    assert main(argv) == 0  # a rerun skips finished training and evaluation
+    assert (out / "patchalign" / "seed0" / "train_summary.json").stat().st_mtime_ns == stamp
+    assert sorted(p.name for p in (out / "patchalign" / "seed0" / "checkpoints").iterdir()) == ckpts

@@ -1,0 +1,297 @@
+"""Meta-World tasks and environment: names, seeding, cameras, clouds, proprio.
+
+The camera checks compare against MuJoCo itself (ray casts through the
+scene), so a wrong axis flip, principal point or depth conversion fails
+here, not only a self-consistent round trip.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from patchalign.envs.metaworld.tasks import (
+    INSTRUCTIONS,
+    MEDIUM_TASKS,
+    TASK_NAMES,
+    expert_class_name,
+    instruction_for,
+    parse_task_list,
+    validate_task,
+)
+
+
+# ---------------------------------------------------------------- no simulator needed
+def test_task_tables_cover_all_50_tasks():
+    assert len(TASK_NAMES) == 50 and len(set(TASK_NAMES)) == 50
+    assert set(INSTRUCTIONS) == set(TASK_NAMES)
+    for task, sentence in INSTRUCTIONS.items():
+        assert sentence and sentence == sentence.strip() and len(sentence.split()) >= 2, task
+    # Every sentence is its own: two tasks with one instruction would be indistinguishable.
+    assert len(set(INSTRUCTIONS.values())) == 50
+    assert len(MEDIUM_TASKS) == 11 and set(MEDIUM_TASKS) <= set(TASK_NAMES)
+
+
+def test_unknown_task_lists_valid_names():
+    with pytest.raises(ValueError, match="pick-place-v3") as err:
+        validate_task("pick-place-v2")
+    assert "reach-v3" in str(err.value) and "'pick-place-v2'" in str(err.value)
+    with pytest.raises(ValueError, match="valid v3 tasks"):
+        instruction_for("nope")
+
+
+def test_parse_task_list_sets_and_order():
+    assert parse_task_list("reach-v3, pick-place-v3,reach-v3") == ["reach-v3", "pick-place-v3"]
+    assert parse_task_list("medium") == list(MEDIUM_TASKS)
+    assert parse_task_list("all") == list(TASK_NAMES)
+    with pytest.raises(ValueError):
+        parse_task_list(" , ")
+
+
+def test_expert_class_names_follow_the_pattern_with_the_one_exception():
+    assert expert_class_name("pick-place-v3") == "SawyerPickPlaceV3Policy"
+    assert expert_class_name("button-press-topdown-wall-v3") == "SawyerButtonPressTopdownWallV3Policy"
+    assert expert_class_name("peg-insert-side-v3") == "SawyerPegInsertionSideV3Policy"
+
+
+@pytest.mark.slow  # a fresh interpreter importing torch: ~5 s on a busy machine
+def test_package_imports_without_touching_metaworld():
+    # The CLI module is imported by `patchalign --help`; it must not pull in the simulator.
+    code = (
+        "import argparse, sys, patchalign.envs.metaworld.cli as cli, patchalign.envs.metaworld.tasks; "
+        "cli.register(argparse.ArgumentParser().add_subparsers()); "
+        "print('metaworld' in sys.modules, 'mujoco' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
+
+
+def test_missing_metaworld_names_the_extra(monkeypatch):
+    from patchalign.envs.metaworld._deps import import_metaworld
+
+    monkeypatch.setitem(sys.modules, "metaworld", None)  # makes `import metaworld` fail
+    with pytest.raises(ImportError, match=r"pip install 'patchalign\[metaworld\]'"):
+        import_metaworld()
+
+
+def test_ensure_gl_backend_picks_egl_headless(monkeypatch):
+    from patchalign.envs import rendering
+
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.delitem(sys.modules, "mujoco.gl_context", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    assert rendering.ensure_gl_backend() == "egl"
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert rendering.ensure_gl_backend() == "osmesa"  # an explicit choice is kept
+
+
+def test_rotate_camera_180_moves_pixels_to_the_opposite_corner():
+    from patchalign.envs.rendering import rotate_camera_180
+    from patchalign.geometry import project_to_pixels
+
+    h, w = 48, 64
+    intrinsics = np.array([[50.0, 0, 30.2], [0, 52.0, 25.7], [0, 0, 1]])
+    angle = 0.3
+    pose = np.eye(4)
+    pose[:3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]]
+    pose[:3, 3] = [0.1, -0.2, 0.05]
+    new_k, new_pose = rotate_camera_180(intrinsics, pose, h, w)
+    points = torch.tensor(np.random.default_rng(0).uniform([-0.3, -0.3, 0.8], [0.3, 0.3, 1.5], (20, 3)))
+    points = torch.from_numpy(pose[:3, :3]) @ points.T + torch.from_numpy(pose[:3, 3:])
+    uv, _ = project_to_pixels(points.T, torch.from_numpy(intrinsics), torch.from_numpy(pose))
+    uv_rot, _ = project_to_pixels(points.T, torch.from_numpy(new_k), torch.from_numpy(new_pose))
+    expected = torch.stack([(w - 1) - uv[:, 0], (h - 1) - uv[:, 1]], dim=-1)
+    torch.testing.assert_close(uv_rot, expected)
+
+
+# ---------------------------------------------------------------- with the simulator
+@pytest.fixture(scope="module")
+def mw():
+    return pytest.importorskip("metaworld")
+
+
+@pytest.fixture(scope="module")
+def env(mw):
+    from patchalign.envs.metaworld.env import MetaWorldEnv
+
+    with MetaWorldEnv("pick-place-v3", seed=0, cameras=("corner2", "topview"), image_size=96) as e:
+        yield e
+
+
+def _layout(env, seed):
+    env.reset(seed=seed)
+    state = env.state_observation
+    return np.concatenate([state[4:7], state[-3:]])  # object and goal positions
+
+
+@pytest.mark.metaworld
+def test_installed_tasks_and_experts_match_the_static_tables(mw):
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from patchalign.envs.metaworld.tasks import available_tasks, expert_policy
+
+    assert available_tasks() == sorted(TASK_NAMES)
+    for task in TASK_NAMES:
+        assert expert_class_name(task) == ENV_POLICY_MAP[task].__name__
+    assert type(expert_policy("peg-insert-side-v3")).__name__ == "SawyerPegInsertionSideV3Policy"
+
+
+@pytest.mark.metaworld
+def test_seeds_give_reproducible_and_distinct_layouts(env):
+    first = _layout(env, 11)
+    other = _layout(env, 12)
+    again = _layout(env, 11)
+    np.testing.assert_array_equal(first, again)
+    assert np.linalg.norm(first[:3] - other[:3]) > 1e-3  # the puck moved
+    assert np.linalg.norm(first[3:] - other[3:]) > 1e-3  # the goal moved
+    # Seeding must not depend on numpy's global generator (Meta-World's fallback).
+    np.random.seed(123)
+    a = _layout(env, 5)
+    np.random.seed(999)
+    b = _layout(env, 5)
+    np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.metaworld
+def test_reset_without_seed_continues_a_reproducible_stream(mw):
+    from patchalign.envs.metaworld.env import MetaWorldEnv
+
+    layouts = []
+    for _ in range(2):
+        with MetaWorldEnv("reach-v3", seed=7, render=False) as e:
+            e.reset()
+            first = e.state_observation[-3:]
+            e.reset()
+            layouts.append((first, e.state_observation[-3:]))
+    np.testing.assert_array_equal(layouts[0][0], layouts[1][0])
+    np.testing.assert_array_equal(layouts[0][1], layouts[1][1])
+    assert not np.allclose(layouts[0][0], layouts[0][1])  # a new layout per episode
+    with MetaWorldEnv("reach-v3", seed=7, render=False) as e:  # reset() first == reset(seed=7)
+        e.reset(seed=7)
+        np.testing.assert_array_equal(e.state_observation[-3:], layouts[0][0])
+
+
+@pytest.mark.metaworld
+def test_observation_layout(env):
+    obs = env.reset(seed=3)
+    assert obs["rgb"].shape == (2, 3, 96, 96) and obs["rgb"].dtype == np.uint8
+    assert obs["depth"].shape == (2, 96, 96) and obs["depth"].dtype == np.float32
+    assert obs["pcd"].shape == (2, 3, 96, 96) and obs["pcd"].dtype == np.float32
+    assert obs["intrinsics"].shape == (2, 3, 3) and obs["extrinsics"].shape == (2, 4, 4)
+    proprio = obs["proprio"]
+    assert proprio.shape == (8,) and proprio.dtype == np.float32
+    np.testing.assert_allclose(proprio[:3], env.tcp_position, atol=1e-6)
+    # The TCP is between the fingers, ~4.5 cm below the hand body (state[0:3]).
+    assert 0.035 < env.state_observation[2] - proprio[2] < 0.055
+    # The hand points down: Meta-World holds the mocap at wxyz (1, 0, 1, 0)/sqrt(2),
+    # i.e. xyzw (0, 0.707, 0, 0.707); the hand follows it within a few degrees.
+    assert abs(np.linalg.norm(proprio[3:7]) - 1) < 1e-5 and proprio[6] >= 0
+    assert np.dot(proprio[3:7], [0, np.sqrt(0.5), 0, np.sqrt(0.5)]) > 0.99
+    assert proprio[7] == pytest.approx(1.0, abs=0.02)  # reset opens the gripper
+    finite = np.isfinite(obs["pcd"][:, 0])
+    assert finite.mean() > 0.1
+    assert env.workspace.contains(obs["pcd"].transpose(0, 2, 3, 1)[finite]).all()
+
+
+@pytest.mark.metaworld
+def test_cloud_matches_mujoco_ray_casts(env):
+    import mujoco
+
+    obs = env.reset(seed=4)
+    model, data = env.raw.model, env.raw.data
+    near = model.vis.map.znear * model.stat.extent
+    visible_groups = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)  # what the renderer draws
+    rng = np.random.default_rng(0)
+    for cam in range(2):
+        k, pose = obs["intrinsics"][cam].astype(np.float64), obs["extrinsics"][cam].astype(np.float64)
+        errors = []
+        for u, v in rng.integers(0, 96, size=(150, 2)):
+            depth = obs["depth"][cam, v, u]
+            if depth <= 0:
+                continue
+            ray = pose[:3, :3] @ np.array([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], 1.0])
+            geom = np.zeros(1, dtype=np.int32)
+            dist = mujoco.mj_ray(model, data, pose[:3, 3], ray / np.linalg.norm(ray), visible_groups, 1, -1, geom)
+            if dist > near:
+                # mj_ray measures along the unit ray; depth is its z in the camera frame.
+                errors.append(abs(dist / np.linalg.norm(ray) - depth))
+        errors = np.array(errors)
+        assert len(errors) > 50
+        # Edge pixels may hit a neighbouring surface; the bulk must agree to well under a millimetre.
+        assert np.median(errors) < 1e-4 and np.mean(errors < 2e-3) > 0.95, env.camera_names[cam]
+
+
+@pytest.mark.metaworld
+def test_cloud_reprojects_onto_its_pixels(env):
+    from patchalign.geometry import project_to_pixels
+
+    obs = env.reset(seed=5)
+    for cam in range(2):
+        xyz = torch.from_numpy(obs["pcd"][cam]).reshape(3, -1).T.double()
+        valid = torch.isfinite(xyz).all(-1)
+        uv, z = project_to_pixels(
+            xyz[valid], torch.from_numpy(obs["intrinsics"][cam]).double(), torch.from_numpy(obs["extrinsics"][cam]).double()
+        )
+        rows, cols = np.divmod(np.flatnonzero(valid.numpy()), 96)
+        np.testing.assert_allclose(uv[:, 0].numpy(), cols, atol=1e-3)
+        np.testing.assert_allclose(uv[:, 1].numpy(), rows, atol=1e-3)
+        np.testing.assert_allclose(z.numpy(), obs["depth"][cam].reshape(-1)[valid.numpy()], rtol=1e-4)
+
+
+@pytest.mark.metaworld
+def test_upside_down_cameras_are_turned_upright_consistently(mw):
+    from patchalign.envs.metaworld.env import MetaWorldEnv
+    from patchalign.geometry import project_to_pixels
+
+    kwargs = dict(seed=2, cameras=("corner2",), image_size=64)
+    with MetaWorldEnv("reach-v3", upright=False, **kwargs) as raw_env, MetaWorldEnv("reach-v3", **kwargs) as up_env:
+        raw, up = raw_env.reset(seed=2), up_env.reset(seed=2)
+    np.testing.assert_array_equal(up["rgb"][0], raw["rgb"][0][:, ::-1, ::-1])
+    np.testing.assert_array_equal(up["depth"][0], raw["depth"][0][::-1, ::-1])
+    # In the upright image the world's up points up: a point above another has a smaller row.
+    low = torch.tensor([[0.0, 0.6, 0.0], [0.0, 0.6, 0.3]], dtype=torch.float64)
+    uv, _ = project_to_pixels(low, torch.from_numpy(up["intrinsics"][0]).double(), torch.from_numpy(up["extrinsics"][0]).double())
+    assert uv[1, 1] < uv[0, 1]
+    uv_raw, _ = project_to_pixels(low, torch.from_numpy(raw["intrinsics"][0]).double(), torch.from_numpy(raw["extrinsics"][0]).double())
+    assert uv_raw[1, 1] > uv_raw[0, 1]  # the raw corner2 image is upside down
+    # Both camera models describe the same clouds.
+    np.testing.assert_allclose(up["pcd"][0], raw["pcd"][0][:, ::-1, ::-1], atol=1e-5, equal_nan=True)
+
+
+@pytest.mark.metaworld
+def test_closing_the_gripper_lowers_openness_and_step_contract(mw):
+    from patchalign.envs.metaworld.env import MetaWorldEnv
+
+    with MetaWorldEnv("reach-v3", seed=0, render=False, max_steps=25) as e:
+        obs = e.reset(seed=0)
+        assert set(obs) == {"proprio"}
+        with pytest.raises(ValueError, match=r"\(4,\) action"):
+            e.step(np.zeros(3))
+        with pytest.raises(ValueError, match="non-finite"):
+            e.step(np.array([0, 0, np.nan, 0]))
+        for i in range(25):
+            obs, reward, success, truncated = e.step(np.array([0.0, 0.0, 0.0, 1.0]))
+            assert truncated == (i == 24) and isinstance(success, bool) and isinstance(reward, float)
+        assert obs["proprio"][7] < 0.05  # closed on nothing
+        with pytest.raises(RuntimeError, match="reset"):
+            e.step(np.zeros(4))
+
+
+@pytest.mark.metaworld
+def test_bad_camera_and_fast_quality_settings(mw):
+    from patchalign.envs.metaworld.env import MetaWorldEnv
+
+    with pytest.raises(ValueError, match="corner2"):
+        MetaWorldEnv("reach-v3", cameras=("nope",))
+    with pytest.raises(ValueError, match="fast"):
+        MetaWorldEnv("reach-v3", render_quality="best")
+    with MetaWorldEnv("reach-v3", cameras=("corner2",), image_size=32) as e:
+        quality = e.raw.model.vis.quality
+        assert quality.offsamples == 0 and quality.shadowsize == 0
+        e.reset(seed=0)
