@@ -8,6 +8,10 @@ import pytest
 import torch
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # no model hub here: fail fast, never hang
+if not os.environ.get("DISPLAY"):
+    # MuJoCo reads MUJOCO_GL once, at its first import (a test's importorskip("metaworld") can be
+    # that import), so choose the headless backend before any test runs.
+    os.environ.setdefault("MUJOCO_GL", "egl")
 torch.set_num_threads(min(2, torch.get_num_threads()))
 
 from patchalign.policy.configuration import PolicyConfig  # noqa: E402
