@@ -90,6 +90,19 @@ def test_fps_never_picks_invalid_points(backend: str) -> None:
     _assert_fps_property(xyz, mask, idx)
 
 
+def test_fps_start_any_is_exact_deterministic_and_masked() -> None:
+    """start="any" (what the policy uses; fpsample's bucket FPS on CPU) is still exact FPS."""
+    xyz = _cloud(3, 500, seed=4)
+    valid = torch.rand(3, 500, generator=torch.Generator().manual_seed(5)) > 0.3
+    xyz[:, 7] = 100.0
+    valid[:, 7] = False  # a far invalid point would be picked at once if the mask were ignored
+    a = farthest_point_sample(xyz, 60, valid, start="any")
+    b = farthest_point_sample(xyz, 60, valid, start="any")
+    assert torch.equal(a, b), "start='any' must be deterministic"
+    assert all(len(set(row.tolist())) == 60 for row in a)
+    _assert_fps_property(xyz, valid_point_mask(xyz, valid), a)
+
+
 @pytest.mark.parametrize("backend", FPS_BACKENDS)
 def test_fps_fewer_valid_points_than_k(backend: str) -> None:
     xyz = _cloud(2, 50, seed=3)

@@ -116,7 +116,7 @@ class RegionEncoder(nn.Module):
                     generator = torch.Generator(device=xyz.device).manual_seed(0)
                 keep = random_valid_subset(valid, self.num_points, generator=generator)
             points = gather(xyz, keep)
-            centers_idx = farthest_point_sample(points, self.num_regions)
+            centers_idx = farthest_point_sample(points, self.num_regions, start="any")
             centers = gather(points, centers_idx)
             groups = k_nearest(centers, points, self.region_size)
         return points, centers, groups

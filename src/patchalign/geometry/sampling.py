@@ -52,11 +52,11 @@ __all__ = [
 
 FpsBackend = Literal["auto", "torch", "fpsample"]
 KnnBackend = Literal["auto", "torch", "kdtree"]
-FpsStart = Literal["first", "random"]
+FpsStart = Literal["first", "random", "any"]
 
 _FPS_BACKENDS = ("auto", "torch", "fpsample")
 _KNN_BACKENDS = ("auto", "torch", "kdtree")
-_FPS_STARTS = ("first", "random")
+_FPS_STARTS = ("first", "random", "any")
 
 # The torch kNN computes a (B, chunk, N) score block at a time. On CPU a block
 # of about 2M floats (8 MiB) stays in cache and was measurably faster than one
@@ -198,8 +198,13 @@ def farthest_point_sample(
             exact ``fps_sampling``, float32 distances), or "auto": fpsample
             for CPU tensors when it is installed, torch otherwise (always
             torch on CUDA).
-        start: "first" (deterministic: the first valid point) or "random"
-            (a valid point drawn with ``generator``).
+        start: "first" (deterministic: the first valid point), "random"
+            (a valid point drawn with ``generator``) or "any" (deterministic,
+            but the start is left to the backend: on CPU with fpsample this
+            runs its bucket/k-d-tree FPS, exact FPS ~3-4x faster than
+            ``fps_sampling``, starting from a point of its own choosing;
+            elsewhere it is "first"). The policy uses "any": it needs an
+            exact, deterministic FPS, not a particular first point.
         generator: torch generator for ``start="random"``; it must live on
             the device of ``xyz``.
 
@@ -220,6 +225,10 @@ def farthest_point_sample(
     k = int(k)
     mask = valid_point_mask(xyz, valid)
     _require_valid_counts(mask, 1, "farthest_point_sample")
+    if start == "any":
+        if backend in ("auto", "fpsample") and xyz.device.type == "cpu" and fpsample_available():
+            return _fps_bucket(xyz, k, mask)
+        start = "first"
     start_idx = _start_indices(mask, start, generator)
 
     if backend == "auto":
@@ -304,6 +313,34 @@ def _fps_fpsample(xyz: torch.Tensor, k: int, mask: torch.Tensor, start_idx: torc
         local = fpsample.fps_sampling(cloud, take, start_idx=local_start).astype(np.int64)
         out[b, :take] = local if members.size == n else members[local]
         out[b, take:] = starts[b]
+    return torch.from_numpy(out)
+
+
+def _fps_bucket(xyz: torch.Tensor, k: int, mask: torch.Tensor) -> torch.Tensor:
+    """Exact FPS with fpsample's bucket k-d tree variant (start chosen by the library).
+
+    ``start_idx=0`` makes it deterministic: it starts at the first point of its internal
+    k-d ordering, which is not point 0 of the cloud.
+    """
+    import fpsample
+
+    points = xyz.detach().to(torch.float32).numpy()
+    usable = mask.numpy()
+    batch = points.shape[0]
+    out = np.empty((batch, k), dtype=np.int64)
+    for b in range(batch):
+        members = np.flatnonzero(usable[b])
+        take = min(k, members.size)
+        cloud = points[b] if members.size == points.shape[1] else points[b, members]
+        if take == members.size or take < 2:  # nothing to choose: every valid point (or one) is taken
+            local = np.arange(take, dtype=np.int64)
+        else:
+            # bucket size 2**h must not exceed the cloud; h = 7 is fpsample's advice for ~4k points
+            h = max(1, min(7, int(np.log2(members.size)) - 1))
+            local = fpsample.bucket_fps_kdline_sampling(cloud, take, h=h, start_idx=0).astype(np.int64)
+        chosen = local if members.size == points.shape[1] else members[local]
+        out[b, :take] = chosen
+        out[b, take:] = chosen[0]
     return torch.from_numpy(out)
 
 

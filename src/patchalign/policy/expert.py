@@ -66,7 +66,7 @@ def sample_context(scene: SceneTokens, fraction: float) -> tuple[torch.Tensor, t
     k = max(1, math.ceil(fraction * s))
     if k >= s:
         return scene.tokens, scene.xyz, scene.valid
-    idx = farthest_point_sample(scene.xyz.detach().float(), k, valid=scene.valid)
+    idx = farthest_point_sample(scene.xyz.detach().float(), k, valid=scene.valid, start="any")
     valid = torch.gather(scene.valid, 1, idx)
     return gather(scene.tokens, idx), gather(scene.xyz, idx), valid
 
