@@ -1,6 +1,8 @@
 """Meta-World evaluation end to end on a tiny checkpoint (needs the metaworld extra)."""
 
 import json
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -13,17 +15,19 @@ pytestmark = [pytest.mark.metaworld, pytest.mark.slow]
 def test_one_evaluation_episode_runs_end_to_end(tmp_path):
     pytest.importorskip("metaworld")
     from patchalign import PatchAlignPolicy
-    from patchalign.eval.cli import main_eval_args, run_eval
 
     cfg = tiny_config(horizon=4, workspace_lower=(-0.6, 0.25, -0.05), workspace_upper=(0.6, 1.05, 0.6),
                       sampler="ddim", num_inference_steps=2)
     torch.manual_seed(0)
     PatchAlignPolicy(cfg).save_pretrained(tmp_path / "ckpt")
     out = tmp_path / "eval"
-    args = main_eval_args(["--checkpoint", str(tmp_path / "ckpt"), "--benchmark", "metaworld",
-                           "--tasks", "reach-v3", "--episodes", "1", "--seeds", "0", "--max-steps", "12",
-                           "--out", str(out)])
-    assert run_eval(args) == 0
+    # A fresh process, as a user runs it: the import order there once segfaulted (diffusers
+    # imported after MuJoCo's EGL context), which an in-process call would not show.
+    cmd = [sys.executable, "-m", "patchalign", "eval", "--checkpoint", str(tmp_path / "ckpt"),
+           "--benchmark", "metaworld", "--tasks", "reach-v3", "--episodes", "1", "--seeds", "0",
+           "--max-steps", "12", "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
     results = json.loads((out / "results.json").read_text())
     rates = results["tasks"]["reach-v3"]["successes"]
     assert len(rates) == 1 and 0.0 <= rates[0] <= 1.0

@@ -65,9 +65,15 @@ class CheckpointPredictor:
         return {**self.__dict__, "_policy": None, "_generator": None}
 
 
-def _itself(obj: Any) -> Any:
-    """A picklable factory: ``functools.partial(_itself, predictor)()`` is the predictor."""
-    return obj
+def _loaded(predictor: "CheckpointPredictor") -> "CheckpointPredictor":
+    """A picklable factory: ``functools.partial(_loaded, predictor)()`` is the predictor, with its
+    policy already loaded.
+
+    Loading first matters: importing diffusers (and through it triton) after MuJoCo has created
+    its EGL context segfaults in libc, so every process builds the policy before any env.
+    """
+    predictor.policy  # noqa: B018 - loads the checkpoint (and its imports) now
+    return predictor
 
 
 def checkpoint_folder(path: str, *, best: bool = False) -> Path:
@@ -95,6 +101,7 @@ def evaluate_metaworld(checkpoint: Path, *, tasks: list[str], episodes: int, see
                        num_inference_steps: int | None, progress: bool = True,
                        max_steps: int | None = None) -> dict[str, Any]:
     """Success of a checkpoint on Meta-World tasks; results in the report format."""
+    import patchalign.policy.modeling  # noqa: F401 - before any EGL context (see _loaded)
     from patchalign.envs.metaworld.rollout import EnvConfig, evaluate_task
     from patchalign.envs.metaworld.tasks import validate_task
 
@@ -117,7 +124,7 @@ def evaluate_metaworld(checkpoint: Path, *, tasks: list[str], episodes: int, see
             factory = CheckpointPredictor(str(checkpoint), device=device, precision=precision, sampler=sampler,
                                           num_inference_steps=num_inference_steps, seed=seed)
             out = evaluate_task(
-                functools.partial(_itself, factory), task, episodes=episodes, seed=seed,
+                functools.partial(_loaded, factory), task, episodes=episodes, seed=seed,
                 nhist=int(model["num_history"]), horizon=horizon, replan_every=replan, workers=workers,
                 videos=videos if seed == seeds[0] else 0, video_dir=video_dir, video_format=video_format,
                 env_config=env_config, device=device, progress=progress,
