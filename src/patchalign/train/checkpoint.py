@@ -3,14 +3,17 @@
 Layout of a run folder::
 
     OUT/checkpoints/00001000/   config.json (policy config + full train config),
-                                model.safetensors (trainable weights),
-                                training_state.pt (optimizer, scheduler, EMA, step, RNG, sampler)
+                                model.safetensors (trainable weights; the EMA ones in EMA runs),
+                                training_state.pt (optimizer, scheduler, EMA, raw weights of EMA
+                                runs, step, RNG, sampler position, validation history)
     OUT/checkpoints/last -> 00001000    (symlink, replaced atomically)
     OUT/checkpoints/best -> 00000500    (lowest validation metric so far)
 
-A checkpoint folder is assembled under ``checkpoints/.tmp-*`` and renamed into place, so a
-run killed mid-write leaves at most a temp folder that is never picked up (and is removed by
-the next save). A checkpoint folder is also a valid ``PatchAlignPolicy.from_pretrained`` folder.
+A checkpoint folder is assembled under ``checkpoints/.tmp-*``, flushed to disk and renamed into
+place, so a run killed mid-write leaves at most a temp folder that is never picked up (and is
+removed by the next save); ``resolve_checkpoint`` falls back to the newest complete step folder
+when ``last`` is missing. A checkpoint folder is also a valid
+``PatchAlignPolicy.from_pretrained`` folder.
 """
 
 from __future__ import annotations
@@ -73,23 +76,43 @@ def write_checkpoint(
     for stale in root.glob(".tmp-*"):
         shutil.rmtree(stale, ignore_errors=True)
     final = root / f"{step:0{STEP_DIGITS}d}"
-    if not (final / STATE_NAME).is_file():
-        tmp = root / f".tmp-{step}-{uuid.uuid4().hex[:8]}"
-        tmp.mkdir()
+    tmp = root / f".tmp-{step}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
         save_model(tmp)
         meta = json.loads((tmp / "config.json").read_text())
         meta["train_config"] = train_config
         meta["step"] = step
         (tmp / "config.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
         torch.save(state, tmp / STATE_NAME)
-        if final.exists():  # an incomplete folder of the same name (no state file): replace it
-            shutil.rmtree(final)
+        _fsync_tree(tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if final.exists():
+        # Same step written before (a resumed run retracing steps, or a folder left without its
+        # state file): move the old one aside first so a complete checkpoint of this step exists
+        # at every moment but the two renames.
+        old = root / f".tmp-old-{step}-{uuid.uuid4().hex[:8]}"
+        os.rename(final, old)
+        os.rename(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
         os.rename(tmp, final)
     _point(root, "last", final)
     if mark_best:
         _point(root, "best", final)
     prune(run_dir, keep_last)
     return final
+
+
+def _fsync_tree(folder: Path) -> None:
+    """Flush a folder's files to disk before it is renamed into place (a power cut must not
+    leave a 'complete' checkpoint with empty files)."""
+    for path in folder.iterdir():
+        if path.is_file():
+            with open(path, "rb") as handle:
+                os.fsync(handle.fileno())
 
 
 def prune(run_dir: Path, keep_last: int) -> None:
@@ -105,6 +128,8 @@ def prune(run_dir: Path, keep_last: int) -> None:
 def resolve_checkpoint(path: str | os.PathLike) -> Path:
     """A run folder (-> its ``checkpoints/last``) or a checkpoint folder -> the checkpoint folder."""
     path = Path(path)
+    if path.name.startswith(".tmp-"):
+        raise ValueError(f"{path} is a checkpoint still being written (or abandoned mid-write), not a checkpoint")
     if (path / STATE_NAME).is_file():
         return path.resolve()
     last = checkpoints_dir(path) / "last"

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import types
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
@@ -18,6 +20,11 @@ from pathlib import Path
 from typing import Any
 
 from patchalign.policy.configuration import PolicyConfig
+
+# Validation metrics where lower is better (what ``best_metric`` may name). The first four are
+# loss terms; the last two need ``val_sample_actions``.
+LOSS_METRICS = ("val/loss", "val/position", "val/rotation", "val/openness")
+ACTION_METRICS = ("val/position_error_cm", "val/rotation_error_deg")
 
 
 @dataclass
@@ -111,6 +118,9 @@ class TrainConfig:
     compile: bool = False
     """``torch.compile`` the action expert."""
     device: str = "auto"
+    num_threads: int = 0
+    """torch intra-op threads per process (0 = torch's default, one per core). On a CPU shared
+    with other jobs, 1 can be several times faster than oversubscribing the cores."""
     feature_cache: str = "off"
     """``off``, ``auto`` (cache frozen CLIP features next to the store when augmentation is off),
     or a folder for the cache."""
@@ -146,10 +156,20 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.feature_cache_dtype not in ("float32", "float16"):
             raise ValueError(f"feature_cache_dtype must be 'float32' or 'float16', got {self.feature_cache_dtype!r}")
+        if self.num_threads < 0:
+            raise ValueError(f"num_threads must be >= 0 (0 = torch's default), got {self.num_threads}")
         if self.time_budget_minutes < 0 or self.val_batches < 0:
             raise ValueError("time_budget_minutes and val_batches must be >= 0")
         if self.data.mode == "keypose" and self.model.horizon != 1:
             raise ValueError(f"keypose mode predicts one pose: model.horizon must be 1, got {self.model.horizon}")
+        if self.best_metric not in LOSS_METRICS + ACTION_METRICS:
+            raise ValueError(
+                f"best_metric {self.best_metric!r} is not a lower-is-better validation metric; "
+                f"choose one of {', '.join(LOSS_METRICS + ACTION_METRICS)}"
+            )
+        if self.best_metric in ACTION_METRICS and not self.val_sample_actions:
+            raise ValueError(f"best_metric {self.best_metric!r} needs val_sample_actions=true "
+                             f"(or pick a loss metric: {', '.join(LOSS_METRICS)})")
         if self.feature_cache != "off" and self.data.augment_rescale:
             raise ValueError(
                 "feature_cache needs data.augment_rescale=false: cached CLIP features are of the "
@@ -180,7 +200,11 @@ class TrainConfig:
         return cls(**data)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True))
+        """Write the configuration as JSON (temp file + rename: never half-written)."""
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True))
+        os.replace(tmp, path)
 
 
 # --- presets --------------------------------------------------------------------------------
@@ -199,17 +223,43 @@ def load_preset(name: str) -> TrainConfig:
     return TrainConfig.from_dict(data)
 
 
-def _parse_value(raw: str, current: Any, hint: Any) -> Any:
+def _matches(value: Any, hint: Any) -> bool:
+    """Whether a JSON-parsed ``value`` fits the annotation ``hint`` (outer type only)."""
+    if hint is Any:
+        return True
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_matches(value, h) for h in typing.get_args(hint))
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin in (list, tuple) or hint in (list, tuple):
+        return isinstance(value, (list, tuple))
+    if origin is dict or hint is dict:
+        return isinstance(value, dict)
+    return True
+
+
+def _parse_value(key: str, raw: str, current: Any, hint: Any) -> Any:
+    """``raw`` (JSON, or a bare string) as a value of the field's type, or a ValueError."""
     try:
         value = json.loads(raw)
     except json.JSONDecodeError:
         value = raw  # a bare string
-    if isinstance(current, bool) or hint is bool:
-        if isinstance(value, str) and value.lower() in ("true", "false", "yes", "no", "1", "0"):
-            return value.lower() in ("true", "yes", "1")
-        if not isinstance(value, bool):
-            raise ValueError(f"expected true/false, got {raw!r}")
-    elif isinstance(current, float) and isinstance(value, int):
+    if hint is bool and isinstance(value, str) and value.lower() in ("true", "false", "yes", "no"):
+        value = value.lower() in ("true", "yes")
+    if not _matches(value, hint):
+        shown = getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
+        example = ' (a JSON list, e.g. \'["front"]\')' if "list" in str(hint) or "tuple" in str(hint) else ""
+        raise ValueError(f"override {key}={raw!r}: expected {shown}{example}, got {type(value).__name__}")
+    if isinstance(current, float) and isinstance(value, int):
         value = float(value)
     elif isinstance(current, tuple) and isinstance(value, list):
         value = tuple(value)
@@ -235,7 +285,7 @@ def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
         if name not in hints or name not in target:
             fields = sorted(f.name for f in dataclasses.fields(cls))
             raise ValueError(f"unknown field {key!r}; {cls.__name__} has: {', '.join(fields)}")
-        target[name] = _parse_value(raw.strip(), target[name], hints[name])
+        target[name] = _parse_value(key, raw.strip(), target[name], hints[name])
     return TrainConfig.from_dict(data)
 
 

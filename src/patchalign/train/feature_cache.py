@@ -87,8 +87,18 @@ class FeatureCache:
     @classmethod
     def for_training(cls, store: EpisodeStore, sampler: SamplerConfig, model: PolicyConfig, *,
                      folder: str | os.PathLike | None = None, device: torch.device | str = "cpu",
-                     build: bool = True, dtype: str = "float32", batch_size: int = 16) -> "FeatureCache":
-        """Open the cache matching this configuration, building it first if needed."""
+                     build: bool = True, dtype: str = "float32", batch_size: int = 16,
+                     progress: bool = True) -> "FeatureCache":
+        """Open the cache matching this configuration, building it first if needed.
+
+        Args:
+            folder: the caches' root (default: ``<store>.feature_cache`` beside the store); each
+                configuration gets its own sub-folder named by the hash of its key.
+            build: build a missing cache (else raise ``FileNotFoundError``).
+            dtype: storage dtype, ``float32`` (exact) or ``float16``.
+            batch_size: frames per backbone call while building.
+            progress: show a progress bar while building.
+        """
         clip = load_clip(model.backbone_weights, seed=model.backbone_seed, random_init=model.random_backbone_init)
         backbone = FrozenCLIPResNet(clip.visual, levels_for_stride(model.patch_stride))
         key = cls.key(store, sampler, model, backbone, dtype)
@@ -100,13 +110,13 @@ class FeatureCache:
         if not build:
             raise FileNotFoundError(f"no feature cache at {target}")
         log.info("building the frozen-feature cache at %s", target)
-        _build(store, sampler, backbone.to(device), key, target, dtype, batch_size, torch.device(device))
+        _build(store, sampler, backbone.to(device), key, target, dtype, batch_size, torch.device(device), progress)
         return cls(target)
 
 
 @torch.no_grad()
 def _build(store: EpisodeStore, sampler: SamplerConfig, backbone: FrozenCLIPResNet, key: dict, target: Path,
-           dtype: str, batch_size: int, device: torch.device) -> None:
+           dtype: str, batch_size: int, device: torch.device, progress: bool = True) -> None:
     from tqdm.auto import tqdm
 
     cameras = key["cameras"]
@@ -118,14 +128,17 @@ def _build(store: EpisodeStore, sampler: SamplerConfig, backbone: FrozenCLIPResN
         offsets: dict[int, int] = {}
         row = 0
         size = sampler.output_size
-        with tqdm(total=total, desc="feature cache", unit="frame") as bar:
+        with tqdm(total=total, desc="feature cache", unit="frame", disable=not progress) as bar:
             for ep in range(len(store)):
                 offsets[ep] = row
                 n = store.episode_meta(ep).num_frames
                 for start in range(0, n, batch_size):
                     frames = list(range(start, min(n, start + batch_size)))
                     images = store.load_frames(ep, frames, cameras)
-                    rgb = torch.from_numpy(images["rgb"]).float() / 255.0  # (F, ncam, 3, H, W)
+                    # (F, ncam, 3, H, W): the same arithmetic as EpisodeDataset (x * (1/255) in
+                    # float32, not x / 255), so cached and live features agree to the last bit
+                    # before the backbone.
+                    rgb = torch.from_numpy(np.multiply(images["rgb"], np.float32(1.0 / 255.0), dtype=np.float32))
                     if size is not None:
                         rgb = torch.stack([resize_images(r, torch.from_numpy(images["pcd"][i]), size)[0]
                                            for i, r in enumerate(rgb)])

@@ -11,12 +11,23 @@ Reproducibility is designed in rather than hoped for:
   2-process DDP run equals a 1-process run with the same global batch (to float tolerance).
 
 Global batch = ``optim.batch_size`` (per process) × processes × ``optim.grad_accumulation``.
-Only rank 0 logs and writes checkpoints.
+Only rank 0 logs, validates and writes checkpoints; a stop request (signal, time budget) is
+agreed by all ranks so they leave the loop at the same step.
+
+Resuming (``Trainer(config, out, resume=run_or_checkpoint)``) continues the checkpoint's own
+configuration: only run-control fields (:data:`RESUME_RUN_FIELDS`: step budget, logging,
+validation and checkpoint cadence, device, precision...) and ``data.store`` / ``num_workers`` /
+``skip_corrupt`` are taken from ``config``; any other difference is refused, naming the fields.
+
+With EMA on, validation and ``model.safetensors`` use the EMA weights (the ones to deploy, so
+``checkpoints/best`` is the best EMA model); the raw weights the optimiser continues from are in
+the training state.
 """
 
 from __future__ import annotations
 
 import contextlib
+import inspect
 import logging
 import math
 import os
@@ -60,6 +71,7 @@ class _Stop:
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> "_Stop":
+        self._previous = {}
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
                 self._previous[sig] = signal.signal(sig, self._handle)
@@ -90,6 +102,23 @@ def position_rotation_openness_errors(pred: torch.Tensor, target: torch.Tensor) 
     return {"position_error_cm": pos, "rotation_error_deg": rot, "openness_accuracy": opened}
 
 
+def _memoize_frozen_fingerprint(policy: PatchAlignPolicy) -> None:
+    """Compute the frozen encoders' fingerprint once per run instead of once per checkpoint.
+
+    ``save_pretrained`` hashes every frozen weight (~100M values, seconds on a CPU) each time;
+    those weights never change during training, so the first value stays right.
+    """
+    compute = policy.frozen_fingerprint
+    cached: list[str] = []
+
+    def frozen_fingerprint() -> str:
+        if not cached:
+            cached.append(compute())
+        return cached[0]
+
+    policy.frozen_fingerprint = frozen_fingerprint  # instance attribute: this policy only
+
+
 class Trainer:
     """Train a :class:`PatchAlignPolicy` as described by a :class:`TrainConfig`.
 
@@ -111,9 +140,12 @@ class Trainer:
         self.rank = int(os.environ.get("RANK", "0"))
         self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         self.device = resolve_device(config.device, self.local_rank)
+        if config.num_threads:
+            torch.set_num_threads(config.num_threads)
         if self.world_size > 1 and not dist.is_initialized():
             dist.init_process_group(backend="nccl" if self.device.type == "cuda" else "gloo")
         self.is_main = self.rank == 0
+        self._stop = _Stop()
         torch.manual_seed(config.seed)
         self._build_data()
         self._build_model()
@@ -156,7 +188,7 @@ class Trainer:
             from patchalign.train.feature_cache import FeatureCache
 
             folder = None if cfg.feature_cache == "auto" else cfg.feature_cache
-            build = dict(folder=folder, device=self.device, dtype=cfg.feature_cache_dtype)
+            build = dict(folder=folder, device=self.device, dtype=cfg.feature_cache_dtype, progress=cfg.progress)
             if self.is_main:  # rank 0 builds; the others wait, then open what it wrote
                 self.feature_cache = FeatureCache.for_training(self.store, sampler_cfg, cfg.model, **build)
             if self.world_size > 1:
@@ -167,13 +199,19 @@ class Trainer:
     def _build_model(self) -> None:
         cfg = self.config
         self.policy = PatchAlignPolicy(cfg.model).to(self.device)
+        _memoize_frozen_fingerprint(self.policy)
         if cfg.compile:
             self.policy.expert.compile()
         self.model: torch.nn.Module = self.policy
         if self.world_size > 1:
-            self.model = torch.nn.parallel.DistributedDataParallel(
-                self.policy, device_ids=[self.device.index] if self.device.type == "cuda" else None
-            )
+            # Every buffer is a frozen constant (CLIP BatchNorm statistics, workspace bounds), equal
+            # on all ranks by construction: broadcasting them before each forward is pure cost.
+            ddp = torch.nn.parallel.DistributedDataParallel
+            no_buffer_sync = ({"forward_sync_buffers": False}
+                              if "forward_sync_buffers" in inspect.signature(ddp.__init__).parameters
+                              else {"broadcast_buffers": False})
+            self.model = ddp(self.policy, device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                             **no_buffer_sync)
         params = self.policy.trainable_parameters()
         opt_cls = torch.optim.AdamW if cfg.optim.optimizer == "adamw" else torch.optim.Adam
         self.optimizer = opt_cls(params, lr=cfg.optim.lr, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay)
@@ -233,7 +271,65 @@ class Trainer:
         return contextlib.nullcontext()
 
     # --- the loop -----------------------------------------------------------------------
-    def fit(self) -> dict[str, float]:
+    def request_stop(self) -> None:
+        """Ask :meth:`fit` to stop after the current step (and write ``checkpoints/last``),
+        as SIGINT/SIGTERM do."""
+        self._stop.requested = True
+
+    def _agree_to_stop(self, out_of_time: bool) -> tuple[bool, bool]:
+        """(stop requested, out of time) agreed by all ranks: one rank stopping alone would
+        leave the others waiting forever in the next gradient all-reduce."""
+        flags = (self._stop.requested, out_of_time)
+        if self.world_size > 1:
+            t = torch.tensor([float(f) for f in flags], device=self.device)
+            dist.all_reduce(t, op=dist.ReduceOp.MAX)
+            flags = (bool(t[0]), bool(t[1]))
+        return flags
+
+    def train_step(self, batches: Iterator[dict[str, Any]]) -> tuple[dict[str, float], float | None]:
+        """One optimiser step over ``grad_accumulation`` micro-batches.
+
+        Returns the loss terms averaged over the micro-batches and the gradient norm before
+        clipping (``None`` when clipping is off).
+        """
+        cfg = self.config
+        accum = cfg.optim.grad_accumulation
+        self.model.train()
+        torch.manual_seed(sample_seed(cfg.seed, self.step, 0xD0))  # any unseeded draw (dropout)
+        terms_sum: dict[str, float] = {}
+        for micro in range(accum):
+            batch = self._prepare(next(batches), self.step, micro, train=True)
+            sync = micro == accum - 1 or self.world_size == 1
+            no_sync = contextlib.nullcontext() if sync else self.model.no_sync()
+            with no_sync, self._autocast():
+                terms = self.model(batch)
+                loss = terms["loss"]
+                if not torch.isfinite(loss.detach()):
+                    where = list(zip(batch["episode"].tolist(), batch["frame"].tolist()))
+                    raise FloatingPointError(
+                        f"non-finite training loss {float(loss.detach())} at step {self.step} (micro-batch {micro}); "
+                        f"samples (episode, frame): {where}"
+                    )
+                (loss / accum).backward()
+            for k, v in terms.items():
+                terms_sum[k] = terms_sum.get(k, 0.0) + float(v.detach()) / accum
+        grad_norm = None
+        if cfg.optim.grad_clip > 0:
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.trainable_parameters(), cfg.optim.grad_clip))
+        self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self._update_ema()
+        self.step += 1
+        self.samples_consumed += cfg.optim.batch_size * self.world_size * accum
+        return terms_sum, grad_norm
+
+    def fit(self) -> dict[str, Any]:
+        """Train until ``max_steps``, the time budget or a stop request (SIGINT/SIGTERM).
+
+        Returns a summary: ``step``, ``stopped_by`` (``max_steps`` | ``time_budget`` |
+        ``signal``) and the last validation metrics.
+        """
         cfg = self.config
         metrics = MetricLogger(self.out_dir, cfg, enabled=self.is_main)
         if self.is_main:
@@ -241,58 +337,43 @@ class Trainer:
             cfg.save(self.out_dir / "train_config.json")
         self.order.load_state_dict(self.order.state_after(self.samples_consumed // self.world_size))
         batches = self._batches()
-        accum = cfg.optim.grad_accumulation
-        global_batch = cfg.optim.batch_size * self.world_size * accum
-        trainable = self.policy.trainable_parameters()
+        global_batch = cfg.optim.batch_size * self.world_size * cfg.optim.grad_accumulation
+        if self.is_main:
+            log.info("global batch %d = %d per process x %d process(es) x %d accumulation; steps %d -> %d",
+                     global_batch, cfg.optim.batch_size, self.world_size, cfg.optim.grad_accumulation,
+                     self.step, cfg.max_steps)
         started, budget = time.monotonic(), cfg.time_budget_minutes * 60
         progress = metrics.progress(cfg.max_steps, self.step) if cfg.progress else None
         stopped_by = "max_steps"
         last_val: dict[str, float] = {}
-        with _Stop() as stop:
+        with self._stop:
             while self.step < cfg.max_steps:
                 tic = time.perf_counter()
-                self.model.train()
-                torch.manual_seed(sample_seed(cfg.seed, self.step, 0xD0))  # any unseeded draw (dropout)
-                terms_sum: dict[str, float] = {}
-                for micro in range(accum):
-                    batch = self._prepare(next(batches), self.step, micro, train=True)
-                    sync = micro == accum - 1 or self.world_size == 1
-                    no_sync = contextlib.nullcontext() if sync else self.model.no_sync()
-                    with no_sync, self._autocast():
-                        terms = self.model(batch)
-                        (terms["loss"] / accum).backward()
-                    for k, v in terms.items():
-                        terms_sum[k] = terms_sum.get(k, 0.0) + float(v.detach()) / accum
-                grad_norm = None
-                if cfg.optim.grad_clip > 0:
-                    grad_norm = float(torch.nn.utils.clip_grad_norm_(trainable, cfg.optim.grad_clip))
-                self.optimizer.step()
-                self.scheduler.step()
-                self.optimizer.zero_grad(set_to_none=True)
-                self._update_ema()
-                self.step += 1
-                self.samples_consumed += global_batch
+                terms, grad_norm = self.train_step(batches)
                 dt = time.perf_counter() - tic
                 if self.is_main and (self.step % cfg.log_every == 0 or self.step == 1):
-                    scalars = {f"train/{k}": v for k, v in terms_sum.items()}
+                    scalars = {f"train/{k}": v for k, v in terms.items()}
                     scalars["train/lr"] = self.scheduler.get_last_lr()[0]
                     scalars["train/samples_per_s"] = global_batch / dt
+                    scalars["train/step_time_s"] = dt
                     if grad_norm is not None:
                         scalars["train/grad_norm"] = grad_norm
                     metrics.log(scalars, self.step)
                 if progress is not None:
                     progress.update(1)
-                    progress.set_postfix(loss=f"{terms_sum['loss']:.3f}", sps=f"{global_batch / dt:.1f}")
-                out_of_time = budget > 0 and time.monotonic() - started >= budget
-                finishing = self.step >= cfg.max_steps or out_of_time or stop.requested
-                if self.step % cfg.val_every == 0 or finishing:
+                    progress.set_postfix(loss=f"{terms['loss']:.3f}", sps=f"{global_batch / dt:.1f}")
+                stop, out_of_time = self._agree_to_stop(budget > 0 and time.monotonic() - started >= budget)
+                finishing = self.step >= cfg.max_steps or out_of_time or stop
+                validating = self.step % cfg.val_every == 0 or finishing
+                is_best = False
+                if validating and self.is_main:  # only rank 0 uses the result (logs, best checkpoint)
                     last_val = self.validate()
                     metrics.log(last_val, self.step)
                     self.history.append({"step": self.step, **last_val})
-                is_best = self._is_best(last_val) if (self.step % cfg.val_every == 0 or finishing) else False
+                    is_best = self._is_best(last_val)
                 if self.step % cfg.checkpoint_every == 0 or finishing or is_best:
                     self.save_checkpoint(mark_best=is_best)
-                if stop.requested:
+                if stop:
                     stopped_by = "signal"
                     break
                 if out_of_time:
@@ -399,13 +480,23 @@ class Trainer:
                 "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
             },
             "world_size": self.world_size,
+            # With EMA, model.safetensors holds the EMA weights (the ones validated and deployed);
+            # the raw weights the optimiser continues from live here.
+            "raw_weights": (None if self.ema is None else
+                            {k: v.detach().cpu().clone() for k, v in self.policy.trainable_state_dict().items()}),
         }
 
     def save_checkpoint(self, *, mark_best: bool = False) -> Path | None:
+        """Write ``checkpoints/<step>`` (and move ``last``, and ``best`` if ``mark_best``); rank 0 only."""
         if not self.is_main:
             return None
+
+        def save_model(folder: Path) -> None:
+            with self._ema_weights():
+                self.policy.save_pretrained(folder)
+
         return ckpt.write_checkpoint(
-            self.out_dir, self.step, save_model=self.policy.save_pretrained,
+            self.out_dir, self.step, save_model=save_model,
             train_config=self.config.to_dict(), state=self._state(), mark_best=mark_best,
             keep_last=self.config.keep_last,
         )
@@ -419,6 +510,8 @@ class Trainer:
         if missing or unexpected:
             raise ValueError(f"checkpoint {folder} does not fit the model: missing {missing[:8]}, unexpected {unexpected[:8]}")
         state = ckpt.load_training_state(folder, map_location=self.device)
+        if state.get("raw_weights") is not None:  # an EMA run: the optimiser's weights
+            self.policy.load_state_dict(state["raw_weights"], strict=False)
         if state.get("world_size", 1) != self.world_size:
             log.warning("resuming a %d-process run with %d processes: the sample order changes",
                         state.get("world_size", 1), self.world_size)
@@ -439,21 +532,50 @@ class Trainer:
         log.info("resumed from %s at step %d", folder, self.step)
 
 
-def _config_for_resume(config: TrainConfig, folder: Path) -> TrainConfig:
-    """The checkpoint's configuration with the run-control fields of ``config``; a model or
-    data configuration that differs from the checkpoint's is refused, naming the fields."""
-    saved = TrainConfig.from_dict(ckpt.read_checkpoint_config(folder)["train_config"])
-    differing = {f"model.{k}": v for k, v in saved.model.diff(config.model).items()}
+# Fields a resumed run takes from the configuration it is given (they control how long and how
+# visibly it runs, or how fast, not what it learns); every other field must equal the checkpoint's.
+RESUME_RUN_FIELDS = ("max_steps", "time_budget_minutes", "log_every", "val_every", "val_batches",
+                     "val_sample_actions", "checkpoint_every", "keep_last", "progress", "wandb", "device",
+                     "num_threads", "precision", "compile", "feature_cache", "feature_cache_dtype")
+RESUME_DATA_FIELDS = ("store", "num_workers", "skip_corrupt")
+# Run fields that change the arithmetic: allowed, but the continuation is no longer bit-identical.
+_NUMERIC_RUN_FIELDS = ("precision", "feature_cache_dtype", "compile")
+
+
+def config_differences(saved: TrainConfig, given: TrainConfig) -> dict[str, tuple[Any, Any]]:
+    """Fields that must match to continue ``saved``'s run but differ in ``given``:
+    ``{"section.field": (saved value, given value)}``."""
+    differing = {f"model.{k}": v for k, v in saved.model.diff(given.model).items() if k != "extra"}
+    a, b = saved.to_dict(), given.to_dict()
     for section in ("data", "optim"):
-        a, b = getattr(saved, section).__dict__, getattr(config, section).__dict__
-        differing.update({f"{section}.{k}": (a[k], b[k]) for k in a if a[k] != b[k] and k != "store"})
+        for k in a[section]:
+            if a[section][k] != b[section][k] and not (section == "data" and k in RESUME_DATA_FIELDS):
+                differing[f"{section}.{k}"] = (a[section][k], b[section][k])
+    for k in a:
+        if k not in ("model", "data", "optim") and k not in RESUME_RUN_FIELDS and a[k] != b[k]:
+            differing[k] = (a[k], b[k])
+    return differing
+
+
+def _config_for_resume(config: TrainConfig, folder: Path) -> TrainConfig:
+    """The checkpoint's configuration with the run-control fields of ``config``; a model, data,
+    optimiser or seed setting that differs from the checkpoint's is refused, naming the fields."""
+    saved = TrainConfig.from_dict(ckpt.read_checkpoint_config(folder)["train_config"])
+    differing = config_differences(saved, config)
     if differing:
-        lines = ", ".join(f"{k}: checkpoint {v[0]!r} vs given {v[1]!r}" for k, v in sorted(differing.items()))
-        raise ValueError(f"the configuration does not match checkpoint {folder}: {lines}")
-    run_fields = ("max_steps", "time_budget_minutes", "log_every", "val_every", "val_batches",
-                  "checkpoint_every", "keep_last", "progress", "wandb", "device")
+        lines = "; ".join(f"{k}: checkpoint {v[0]!r} vs given {v[1]!r}" for k, v in sorted(differing.items()))
+        raise ValueError(
+            f"the configuration does not match checkpoint {folder}: {lines}. Resume with the "
+            f"checkpoint's settings (only {', '.join(RESUME_RUN_FIELDS)} and data.{{"
+            f"{', '.join(RESUME_DATA_FIELDS)}}} may change), or start a new run"
+        )
     merged = saved.to_dict()
-    for name in run_fields:
+    for name in RESUME_RUN_FIELDS:
         merged[name] = getattr(config, name)
+        if name in _NUMERIC_RUN_FIELDS and getattr(saved, name) != getattr(config, name):
+            log.warning("resuming with %s=%r (checkpoint: %r): the continuation is not bit-identical",
+                        name, getattr(config, name), getattr(saved, name))
+    for name in RESUME_DATA_FIELDS:
+        merged["data"][name] = getattr(config.data, name)
     merged["data"]["store"] = config.data.store or saved.data.store
     return TrainConfig.from_dict(merged)
