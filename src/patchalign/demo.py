@@ -115,8 +115,9 @@ def run_demo(args: argparse.Namespace) -> int:
     print(header)
     print("|" + "---|" * (len(reports) + 1))
     aggregates = {name: aggregate(r) for name, r in reports.items()}
-    for i, task in enumerate(tasks):
-        cells = [f"{100 * aggregates[n].tasks[i].mean:.0f}" for n in reports]
+    by_task = {name: {score.task: score for score in agg.tasks} for name, agg in aggregates.items()}
+    for task in tasks:
+        cells = [f"{100 * by_task[n][task].mean:.0f}" for n in reports]
         print(f"| {task} | " + " | ".join(cells) + " |")
     print("| **mean** | " + " | ".join(f"{100 * a.mean:.1f}" for a in aggregates.values()) + " |")
     print(f"\ntotal time {(time.monotonic() - started) / 60:.1f} min; everything is in {out}")
