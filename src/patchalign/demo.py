@@ -24,7 +24,7 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 DEMO_TASKS = "reach-v3,button-press-topdown-v3,drawer-close-v3"
-SECONDS_PER_EVAL_EPISODE = 15.0  # measured order of magnitude on 2 cores (render + DDIM replans)
+SECONDS_PER_EVAL_EPISODE = 30.0  # measured 35-70 s per 500-step episode on a loaded 2-core VM, less when idle
 
 
 def _ensure_rendering() -> None:

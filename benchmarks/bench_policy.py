@@ -1,0 +1,306 @@
+"""Time one training step and one ``predict_action`` of the policy on CPU (issue 2, item 7).
+
+A thin entry point to :mod:`patchalign.bench` (the same code as ``patchalign bench``): at the
+paper's RLBench configuration it times a training step at batch 8 and 32, fp32 and bf16
+autocast, with and without the frozen-feature cache, and ``predict_action`` at batch 1 for the
+full 100-step DDPM chain and DDIM at fewer steps; medians of interleaved repeats, a table on
+stdout and JSON in ``benchmarks/results/``. Every ``patchalign bench`` option is accepted::
+
+    .venv/bin/python benchmarks/bench_policy.py                      # train + predict, RLBench config
+    .venv/bin/python benchmarks/bench_policy.py --what train,predict,points,memory,profile
+    .venv/bin/python benchmarks/bench_policy.py --config metaworld --out benchmarks/results/speed_metaworld.json
+
+``--experiment NAME`` instead measures a *proposed* change of the policy against the current
+code, in one run, interleaved, on two policies with identical weights (the change is applied
+to the second one's module instances only; no policy file is edited):
+
+- ``sdpa-padding``: zero-pad the values to the query/key head width so that CPU SDPA takes its
+  fused flash kernel (it needs equal q/k/v widths; ours are 18/18/15 at C = 120, 8 heads, so
+  every attention runs the unfused math path). Exact: the padded channels are sliced off.
+- ``compile``: ``torch.compile`` of the denoising step (the expert's ``denoise``).
+- ``compile-pointnet``: ``torch.compile`` of the region PointNet (forward and backward).
+- ``pointnet-checkpoint``: activation checkpointing of the region PointNet (its (B, K, M, 128)
+  activations are recomputed in the backward pass instead of stored); with ``--what memory``
+  also the peak RSS of a training step at ``--memory-batches``, current vs proposed, each in a
+  fresh subprocess.
+- ``pointnet-chunked-checkpoint``: the same, but the K groups are split into 8 chunks, each
+  checkpointed on its own, so the backward pass recomputes (and holds) one chunk at a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+import types
+from pathlib import Path
+from typing import Any
+
+from patchalign.bench import add_arguments, run_bench
+
+EXPERIMENTS = ("sdpa-padding", "compile", "compile-pointnet", "pointnet-checkpoint", "pointnet-chunked-checkpoint")
+
+
+def padded_attention_forward(self, x, *, context=None, context_kv=None, rotary_x=None, rotary_context=None,
+                             key_valid=None):
+    """``Attention.forward`` with the values padded to the q/k head width (the proposed change).
+
+    Zero value channels add zero output channels, which are sliced off; the softmax scale is
+    given explicitly so it stays 1/sqrt(qk_head_dim) whichever tensor is padded.
+    """
+    import torch.nn.functional as F
+
+    from patchalign.policy.attention import apply_rotary
+
+    qk_width = self.heads * self.qk_dim
+    if self.cross:
+        q = self._split(self.q(x), self.qk_dim)
+        if context_kv is None:
+            if context is None:
+                raise ValueError("cross-attention needs a context")
+            context_kv = self.project_context(context, rotary_context)
+        k, v = context_kv
+    else:
+        qkv = self.qkv(x)
+        q = self._split(qkv[..., :qk_width], self.qk_dim)
+        k = self._split(qkv[..., qk_width: 2 * qk_width], self.qk_dim)
+        v = self._split(qkv[..., 2 * qk_width:], self.v_dim)
+        if rotary_x is not None:
+            k = apply_rotary(k, *rotary_x)
+    if rotary_x is not None:
+        q = apply_rotary(q, *rotary_x)
+    mask = None if key_valid is None else key_valid[:, None, None, :]
+    width = max(self.qk_dim, self.v_dim)
+    if self.qk_dim < width:  # zero q/k channels leave every dot product unchanged
+        q, k = F.pad(q, (0, width - self.qk_dim)), F.pad(k, (0, width - self.qk_dim))
+    if self.v_dim < width:
+        v = F.pad(v, (0, width - self.v_dim))
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0,
+                                         scale=1.0 / math.sqrt(self.qk_dim))[..., : self.v_dim]
+    return self.out(out.transpose(1, 2).flatten(-2))
+
+
+def apply_sdpa_padding(policy) -> int:
+    """Patch every Attention instance of ``policy``; returns how many."""
+    from patchalign.policy.attention import Attention
+
+    count = 0
+    for module in policy.modules():
+        if isinstance(module, Attention):
+            module.forward = types.MethodType(padded_attention_forward, module)
+            count += 1
+    return count
+
+
+def apply_compile(policy) -> int:
+    import torch
+
+    policy.expert.denoise = torch.compile(policy.expert.denoise, dynamic=False)
+    return 1
+
+
+def apply_compile_pointnet(policy) -> int:
+    import torch
+
+    pointnet = policy.fusion.regions.pointnet
+    pointnet.forward = torch.compile(pointnet.forward, dynamic=False)
+    return 1
+
+
+def apply_pointnet_checkpoint(policy) -> int:
+    import torch
+    import torch.utils.checkpoint
+
+    pointnet = policy.fusion.regions.pointnet
+    original = pointnet.forward
+
+    def forward(offsets, mask=None):
+        if not (pointnet.training and torch.is_grad_enabled()):
+            return original(offsets, mask)
+        return torch.utils.checkpoint.checkpoint(original, offsets, mask, use_reentrant=False)
+
+    pointnet.forward = forward
+    return 1
+
+
+def apply_pointnet_chunked_checkpoint(policy, chunks: int = 8) -> int:
+    import torch
+    import torch.utils.checkpoint
+
+    pointnet = policy.fusion.regions.pointnet
+    original = pointnet.forward
+
+    def forward(offsets, mask=None):
+        if not (pointnet.training and torch.is_grad_enabled()):
+            return original(offsets, mask)
+        # Groups are independent (per-point MLP, LayerNorm per point, max within a group).
+        pieces = []
+        for part in torch.arange(offsets.shape[1]).chunk(chunks):
+            sub_mask = None if mask is None else mask[:, part[0]: part[-1] + 1]
+            pieces.append(torch.utils.checkpoint.checkpoint(
+                original, offsets[:, part[0]: part[-1] + 1], sub_mask, use_reentrant=False))
+        return torch.cat(pieces, dim=1)
+
+    pointnet.forward = forward
+    return 1
+
+
+APPLY = {"sdpa-padding": apply_sdpa_padding, "compile": apply_compile, "compile-pointnet": apply_compile_pointnet,
+         "pointnet-checkpoint": apply_pointnet_checkpoint,
+         "pointnet-chunked-checkpoint": apply_pointnet_chunked_checkpoint}
+
+
+def memory_experiment_child(argv: list[str]) -> int:
+    """Subprocess body: peak memory of one training step with or without the change."""
+    import json
+
+    import torch
+
+    from patchalign import bench
+    from patchalign.policy.modeling import PatchAlignPolicy
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--experiment-memory-child", choices=EXPERIMENTS, required=True)
+    parser.add_argument("--config", required=True)
+    parser.add_argument("--batch", type=int, required=True)
+    parser.add_argument("--proposed", action="store_true")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    # Reuse bench.memory_child's measurement with the change applied to the policy it builds.
+    original_init = PatchAlignPolicy.__init__
+
+    def init(self, *a, **k):
+        original_init(self, *a, **k)
+        if args.proposed:
+            APPLY[args.experiment_memory_child](self)
+
+    PatchAlignPolicy.__init__ = init
+    config = bench.bench_config(args.config)
+    result = bench.memory_child(config.to_dict(), args.batch, "fp32", 1, "cpu", args.threads)
+    result["proposed"] = args.proposed
+    print(json.dumps(result))
+    return 0
+
+
+def run_memory_experiment(args: argparse.Namespace) -> list[dict[str, Any]]:
+    import json
+    import subprocess
+
+    rows = []
+    for b in args.memory_batches:
+        for proposed in (False, True):
+            cmd = [sys.executable, __file__, "--experiment-memory-child", args.experiment, "--config", args.config,
+                   "--batch", str(b), "--threads", str(args.threads)] + (["--proposed"] if proposed else [])
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            if done.returncode != 0:
+                raise RuntimeError(f"memory child failed:\n{done.stderr[-3000:]}")
+            row = json.loads(done.stdout.strip().splitlines()[-1])
+            rows.append(row)
+            print(f"  memory b{b} {'proposed' if proposed else 'current '}: step high-water "
+                  f"{row['step_peak_rss_gib']:.2f} GiB, peak {row['peak_rss_gib']:.2f} GiB, "
+                  f"before step {row['rss_before_step_gib']:.2f} GiB, step {row['step_s'][0]:.1f} s", flush=True)
+    return rows
+
+
+def run_experiment(args: argparse.Namespace) -> int:
+    """Current code vs the proposed change, same weights, interleaved; JSON + table."""
+    import torch
+
+    from patchalign.bench import (
+        _fmt, _group, _predict, bench_config, load_average, make_optimizer, synthetic_batch, train_step,
+        write_json_atomic,
+    )
+    from patchalign.policy.modeling import PatchAlignPolicy
+
+    torch.set_num_threads(args.threads)
+    config = bench_config(args.config)
+    current = PatchAlignPolicy(config)
+    proposed = PatchAlignPolicy(config)
+    proposed.load_state_dict(current.state_dict())
+    patched = APPLY[args.experiment](proposed)
+    full = config.num_train_timesteps
+    one = synthetic_batch(config, 1, seed=1, with_action=False)
+    checks: dict[str, Any] = {"patched_modules": patched}
+
+    # Same result: predictions with the same noise, losses with the same per-sample seeds.
+    for policy in (current, proposed):
+        policy.eval()
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    t0 = time.perf_counter()
+    a = current.predict_action(one, sampler="ddim", num_inference_steps=10, generator=gen())
+    b = proposed.predict_action(one, sampler="ddim", num_inference_steps=10, generator=gen())
+    checks["first_call_s"] = time.perf_counter() - t0  # includes compilation for 'compile'
+    checks["predict_max_abs_diff"] = float((a - b).abs().max())
+    train_data = {b_: synthetic_batch(config, b_, seed=b_) for b_ in args.train_batches}
+    for policy in (current, proposed):
+        policy.train()
+    seeded = {**train_data[args.train_batches[0]], "sample_seeds": torch.arange(args.train_batches[0])}
+    with torch.no_grad():
+        checks["loss_abs_diff"] = float((current.compute_loss(seeded) - proposed.compute_loss(seeded)).abs())
+    print("checks:", checks, flush=True)
+
+    rows = []
+    if "predict" in args.what:
+        for policy in (current, proposed):
+            policy.eval()
+        fns, params = {}, {}
+        for sampler, steps in (("ddpm", full), ("ddim", min(10, full - 1))):
+            for precision in args.precisions:
+                for label, policy in (("current", current), ("proposed", proposed)):
+                    name = f"predict b1 {sampler}-{steps} {precision} {label}"
+                    fns[name] = lambda p=policy, s=sampler, k=steps, pr=precision: _predict(p, one, s, k, pr)
+                    params[name] = dict(batch=1, sampler=sampler, steps=steps, precision=precision, variant=label)
+        rows += _group("predict", fns, params, args.repeats, args.warmup)
+    if "train" in args.what:
+        optimizers = {id(current): make_optimizer(current), id(proposed): make_optimizer(proposed)}
+        for policy in (current, proposed):
+            policy.train()
+        for b_, data in train_data.items():
+            fns, params = {}, {}
+            for precision in args.precisions:
+                for label, policy in (("current", current), ("proposed", proposed)):
+                    name = f"train b{b_} {precision} {label}"
+                    fns[name] = lambda p=policy, pr=precision, d=data: train_step(p, optimizers[id(p)], d, pr)
+                    params[name] = dict(batch=b_, precision=precision, variant=label)
+            rows += _group("train", fns, params, args.repeats, args.warmup)
+
+    memory = run_memory_experiment(args) if "memory" in args.what else []
+
+    lines = ["| variant | current | proposed | speed-up | load |", "|---|---:|---:|---:|---|"]
+    for r in rows:
+        if r.params["variant"] != "current":
+            continue
+        twin = next(t for t in rows if t.name == r.name.replace(" current", " proposed"))
+        lines.append(f"| {r.name.replace(' current', '')} | {_fmt(r.median_s)} | {_fmt(twin.median_s)} | "
+                     f"{r.median_s / twin.median_s:.2f}x | {r.load[0]}->{twin.load[1]} |")
+    table = "\n".join(lines)
+    print()
+    print(table)
+    from dataclasses import asdict
+
+    out = Path(args.out)
+    write_json_atomic(out, {"experiment": args.experiment, "config": config.to_dict(), "threads": args.threads,
+                            "checks": checks, "timings": [asdict(r) for r in rows], "memory": memory, "table": table,
+                            "load_end": load_average(), "command": " ".join(sys.argv)})
+    print(f"\nwrote {out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if "--experiment-memory-child" in argv:
+        return memory_experiment_child(argv)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    parser.add_argument("--experiment", choices=EXPERIMENTS,
+                        help="measure a proposed policy change against the current code (train/predict only)")
+    parser.set_defaults(what=["train", "predict"])
+    args = parser.parse_args(argv)
+    if args.experiment:
+        return run_experiment(args)
+    return run_bench(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
