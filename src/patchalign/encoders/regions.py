@@ -29,10 +29,12 @@ def masked_max(x: torch.Tensor, mask: torch.Tensor | None, dim: int) -> torch.Te
 
     A group with no valid member gets zeros (its token is masked downstream anyway).
     """
+    # max(dim).values, not amax: same forward, but its backward is one scatter instead of
+    # amax's four passes over the (B, K, M, D) tensor (1.14-1.18x on the PointNet, measured).
     if mask is None:
-        return x.amax(dim=dim)
+        return x.max(dim=dim).values
     filled = x.masked_fill(~mask.unsqueeze(-1), float("-inf"))
-    out = filled.amax(dim=dim)
+    out = filled.max(dim=dim).values
     return torch.where(torch.isfinite(out), out, torch.zeros_like(out))
 
 

@@ -201,7 +201,9 @@ class Trainer:
         self.policy = PatchAlignPolicy(cfg.model).to(self.device)
         _memoize_frozen_fingerprint(self.policy)
         if cfg.compile:
-            self.policy.expert.compile()
+            # The policy calls these two methods, never expert.__call__, so compile them.
+            self.policy.expert.denoise = torch.compile(self.policy.expert.denoise)
+            self.policy.expert.encode_context = torch.compile(self.policy.expert.encode_context)
         self.model: torch.nn.Module = self.policy
         if self.world_size > 1:
             # Every buffer is a frozen constant (CLIP BatchNorm statistics, workspace bounds), equal
