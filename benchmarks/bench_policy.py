@@ -25,6 +25,7 @@ to the second one's module instances only; no policy file is edited):
   fresh subprocess.
 - ``pointnet-chunked-checkpoint``: the same, but the K groups are split into 8 chunks, each
   checkpointed on its own, so the backward pass recomputes (and holds) one chunk at a time.
+- ``backbone-channels-last``: the frozen RN50 (weights and input) in channels_last memory format.
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ from typing import Any
 
 from patchalign.bench import add_arguments, run_bench
 
-EXPERIMENTS = ("sdpa-padding", "compile", "compile-pointnet", "pointnet-checkpoint", "pointnet-chunked-checkpoint")
+EXPERIMENTS = ("sdpa-padding", "compile", "compile-pointnet", "pointnet-checkpoint", "pointnet-chunked-checkpoint",
+               "backbone-channels-last")
 
 
 def padded_attention_forward(self, x, *, context=None, context_kv=None, rotary_x=None, rotary_context=None,
@@ -146,9 +148,25 @@ def apply_pointnet_chunked_checkpoint(policy, chunks: int = 8) -> int:
     return 1
 
 
+def apply_backbone_channels_last(policy) -> int:
+    import torch
+
+    backbone = policy.vision.backbone
+    backbone.to(memory_format=torch.channels_last)
+    original = backbone.forward
+
+    def forward(rgb):
+        out = original(rgb.contiguous(memory_format=torch.channels_last))
+        return {k: v.contiguous() for k, v in out.items()}  # what the pyramid and the cache expect
+
+    backbone.forward = forward
+    return 1
+
+
 APPLY = {"sdpa-padding": apply_sdpa_padding, "compile": apply_compile, "compile-pointnet": apply_compile_pointnet,
          "pointnet-checkpoint": apply_pointnet_checkpoint,
-         "pointnet-chunked-checkpoint": apply_pointnet_chunked_checkpoint}
+         "pointnet-chunked-checkpoint": apply_pointnet_chunked_checkpoint,
+         "backbone-channels-last": apply_backbone_channels_last}
 
 
 def memory_experiment_child(argv: list[str]) -> int:
