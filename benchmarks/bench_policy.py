@@ -17,6 +17,7 @@ to the second one's module instances only; no policy file is edited):
 - ``sdpa-padding``: zero-pad the values to the query/key head width so that CPU SDPA takes its
   fused flash kernel (it needs equal q/k/v widths; ours are 18/18/15 at C = 120, 8 heads, so
   every attention runs the unfused math path). Exact: the padded channels are sliced off.
+  Applied to the policy in commit bc1f7c5; against that code both sides are the same.
 - ``compile``: ``torch.compile`` of the denoising step (the expert's ``denoise``).
 - ``compile-pointnet``: ``torch.compile`` of the region PointNet (forward and backward).
 - ``pointnet-checkpoint``: activation checkpointing of the region PointNet (its (B, K, M, 128)
