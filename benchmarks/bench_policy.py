@@ -12,12 +12,10 @@ stdout and JSON in ``benchmarks/results/``. Every ``patchalign bench`` option is
 
 ``--experiment NAME`` instead measures a *proposed* change of the policy against the current
 code, in one run, interleaved, on two policies with identical weights (the change is applied
-to the second one's module instances only; no policy file is edited):
+to the second one's module instances only; no policy file is edited). The value-padding
+experiment (``benchmarks/results/experiment_sdpa_padding_t1.json``) was applied to the policy in
+commit bc1f7c5 and removed from here:
 
-- ``sdpa-padding``: zero-pad the values to the query/key head width so that CPU SDPA takes its
-  fused flash kernel (it needs equal q/k/v widths; ours are 18/18/15 at C = 120, 8 heads, so
-  every attention runs the unfused math path). Exact: the padded channels are sliced off.
-  Applied to the policy in commit bc1f7c5; against that code both sides are the same.
 - ``compile``: ``torch.compile`` of the denoising step (the expert's ``denoise``).
 - ``compile-pointnet``: ``torch.compile`` of the region PointNet (forward and backward).
 - ``pointnet-checkpoint``: activation checkpointing of the region PointNet (its (B, K, M, 128)
@@ -32,68 +30,15 @@ to the second one's module instances only; no policy file is edited):
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
-import types
 from pathlib import Path
 from typing import Any
 
 from patchalign.bench import add_arguments, run_bench
 
-EXPERIMENTS = ("sdpa-padding", "compile", "compile-pointnet", "pointnet-checkpoint", "pointnet-chunked-checkpoint",
+EXPERIMENTS = ("compile", "compile-pointnet", "pointnet-checkpoint", "pointnet-chunked-checkpoint",
                "backbone-channels-last")
-
-
-def padded_attention_forward(self, x, *, context=None, context_kv=None, rotary_x=None, rotary_context=None,
-                             key_valid=None):
-    """``Attention.forward`` with the values padded to the q/k head width (the proposed change).
-
-    Zero value channels add zero output channels, which are sliced off; the softmax scale is
-    given explicitly so it stays 1/sqrt(qk_head_dim) whichever tensor is padded.
-    """
-    import torch.nn.functional as F
-
-    from patchalign.policy.attention import apply_rotary
-
-    qk_width = self.heads * self.qk_dim
-    if self.cross:
-        q = self._split(self.q(x), self.qk_dim)
-        if context_kv is None:
-            if context is None:
-                raise ValueError("cross-attention needs a context")
-            context_kv = self.project_context(context, rotary_context)
-        k, v = context_kv
-    else:
-        qkv = self.qkv(x)
-        q = self._split(qkv[..., :qk_width], self.qk_dim)
-        k = self._split(qkv[..., qk_width: 2 * qk_width], self.qk_dim)
-        v = self._split(qkv[..., 2 * qk_width:], self.v_dim)
-        if rotary_x is not None:
-            k = apply_rotary(k, *rotary_x)
-    if rotary_x is not None:
-        q = apply_rotary(q, *rotary_x)
-    mask = None if key_valid is None else key_valid[:, None, None, :]
-    width = max(self.qk_dim, self.v_dim)
-    if self.qk_dim < width:  # zero q/k channels leave every dot product unchanged
-        q, k = F.pad(q, (0, width - self.qk_dim)), F.pad(k, (0, width - self.qk_dim))
-    if self.v_dim < width:
-        v = F.pad(v, (0, width - self.v_dim))
-    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0,
-                                         scale=1.0 / math.sqrt(self.qk_dim))[..., : self.v_dim]
-    return self.out(out.transpose(1, 2).flatten(-2))
-
-
-def apply_sdpa_padding(policy) -> int:
-    """Patch every Attention instance of ``policy``; returns how many."""
-    from patchalign.policy.attention import Attention
-
-    count = 0
-    for module in policy.modules():
-        if isinstance(module, Attention):
-            module.forward = types.MethodType(padded_attention_forward, module)
-            count += 1
-    return count
 
 
 def apply_compile(policy) -> int:
@@ -164,7 +109,7 @@ def apply_backbone_channels_last(policy) -> int:
     return 1
 
 
-APPLY = {"sdpa-padding": apply_sdpa_padding, "compile": apply_compile, "compile-pointnet": apply_compile_pointnet,
+APPLY = {"compile": apply_compile, "compile-pointnet": apply_compile_pointnet,
          "pointnet-checkpoint": apply_pointnet_checkpoint,
          "pointnet-chunked-checkpoint": apply_pointnet_chunked_checkpoint,
          "backbone-channels-last": apply_backbone_channels_last}
