@@ -12,19 +12,17 @@ stdout and JSON in ``benchmarks/results/``. Every ``patchalign bench`` option is
 
 ``--experiment NAME`` instead measures a *proposed* change of the policy against the current
 code, in one run, interleaved, on two policies with identical weights (the change is applied
-to the second one's module instances only; no policy file is edited). The value-padding
-experiment (``benchmarks/results/experiment_sdpa_padding_t1.json``) was applied to the policy in
-commit bc1f7c5 and removed from here:
+to the second one's module instances only; no policy file is edited); with ``--what memory``
+also the peak RSS of a training step at ``--memory-batches``, current vs proposed, each in a
+fresh subprocess.
 
 - ``compile``: ``torch.compile`` of the denoising step (the expert's ``denoise``).
 - ``compile-pointnet``: ``torch.compile`` of the region PointNet (forward and backward).
-- ``pointnet-checkpoint``: activation checkpointing of the region PointNet (its (B, K, M, 128)
-  activations are recomputed in the backward pass instead of stored); with ``--what memory``
-  also the peak RSS of a training step at ``--memory-batches``, current vs proposed, each in a
-  fresh subprocess.
-- ``pointnet-chunked-checkpoint``: the same, but the K groups are split into 8 chunks, each
-  checkpointed on its own, so the backward pass recomputes (and holds) one chunk at a time.
-- ``backbone-channels-last``: the frozen RN50 (weights and input) in channels_last memory format.
+
+Experiments that paid were moved into the policy and removed from here; their result files
+stay in ``benchmarks/results/``: value padding for the fused SDPA kernel (commit bc1f7c5),
+chunked activation checkpointing of the region PointNet (``PolicyConfig.pointnet_checkpoint_chunks``)
+and the channels_last frozen backbone (``experiment_pointnet_*``, ``experiment_backbone_channels_last_*``).
 """
 
 from __future__ import annotations
@@ -37,8 +35,7 @@ from typing import Any
 
 from patchalign.bench import add_arguments, run_bench
 
-EXPERIMENTS = ("compile", "compile-pointnet", "pointnet-checkpoint", "pointnet-chunked-checkpoint",
-               "backbone-channels-last")
+EXPERIMENTS = ("compile", "compile-pointnet")
 
 
 def apply_compile(policy) -> int:
@@ -56,63 +53,7 @@ def apply_compile_pointnet(policy) -> int:
     return 1
 
 
-def apply_pointnet_checkpoint(policy) -> int:
-    import torch
-    import torch.utils.checkpoint
-
-    pointnet = policy.fusion.regions.pointnet
-    original = pointnet.forward
-
-    def forward(offsets, mask=None):
-        if not (pointnet.training and torch.is_grad_enabled()):
-            return original(offsets, mask)
-        return torch.utils.checkpoint.checkpoint(original, offsets, mask, use_reentrant=False)
-
-    pointnet.forward = forward
-    return 1
-
-
-def apply_pointnet_chunked_checkpoint(policy, chunks: int = 8) -> int:
-    import torch
-    import torch.utils.checkpoint
-
-    pointnet = policy.fusion.regions.pointnet
-    original = pointnet.forward
-
-    def forward(offsets, mask=None):
-        if not (pointnet.training and torch.is_grad_enabled()):
-            return original(offsets, mask)
-        # Groups are independent (per-point MLP, LayerNorm per point, max within a group).
-        pieces = []
-        for part in torch.arange(offsets.shape[1]).chunk(chunks):
-            sub_mask = None if mask is None else mask[:, part[0]: part[-1] + 1]
-            pieces.append(torch.utils.checkpoint.checkpoint(
-                original, offsets[:, part[0]: part[-1] + 1], sub_mask, use_reentrant=False))
-        return torch.cat(pieces, dim=1)
-
-    pointnet.forward = forward
-    return 1
-
-
-def apply_backbone_channels_last(policy) -> int:
-    import torch
-
-    backbone = policy.vision.backbone
-    backbone.to(memory_format=torch.channels_last)
-    original = backbone.forward
-
-    def forward(rgb):
-        out = original(rgb.contiguous(memory_format=torch.channels_last))
-        return {k: v.contiguous() for k, v in out.items()}  # what the pyramid and the cache expect
-
-    backbone.forward = forward
-    return 1
-
-
-APPLY = {"compile": apply_compile, "compile-pointnet": apply_compile_pointnet,
-         "pointnet-checkpoint": apply_pointnet_checkpoint,
-         "pointnet-chunked-checkpoint": apply_pointnet_chunked_checkpoint,
-         "backbone-channels-last": apply_backbone_channels_last}
+APPLY = {"compile": apply_compile, "compile-pointnet": apply_compile_pointnet}
 
 
 def memory_experiment_child(argv: list[str]) -> int:

@@ -46,3 +46,16 @@ def test_smoke_ablation_two_variants_one_seed_resumes(tmp_path):
     assert main(argv) == 0  # a rerun skips finished training and evaluation
     assert (out / "patchalign" / "seed0" / "train_summary.json").stat().st_mtime_ns == stamp
     assert sorted(p.name for p in (out / "patchalign" / "seed0" / "checkpoints").iterdir()) == ckpts
+
+
+def test_an_interrupted_training_is_not_evaluated(tmp_path, monkeypatch):
+    from patchalign.train import trainer
+
+    monkeypatch.setattr(trainer.Trainer, "fit", lambda self: {"step": 1, "stopped_by": "signal"})
+    out = tmp_path / "ablation"
+    argv = ["ablate", "--benchmark", "offline", "--preset", "smoke", "--variants", "patchalign",
+            "--seeds", "0", "--max-steps", "4", "--out", str(out)]
+    assert main(argv) == 130
+    run = out / "patchalign" / "seed0"
+    assert not (run / "train_summary.json").exists() and not (run / "eval").exists()
+    assert not (out / "results.json").exists()

@@ -89,3 +89,47 @@ def test_minilm_is_a_real_pretrained_sentence_model():
     pooled = (feats * valid[..., None]).sum(1) / valid.sum(1, keepdim=True)
     sim = torch.nn.functional.cosine_similarity(pooled[:, None], pooled[None], dim=-1)
     assert sim[0, 1] > sim[0, 2] + 0.1  # paraphrases are closer than unrelated instructions
+
+
+def test_backbone_in_channels_last_matches_the_plain_layout_forward():
+    clip = load_clip("random", seed=3)
+    enc = VisionEncoder(clip.visual, stride=8, out_channels=8)
+    x = torch.rand(2, 3, 64, 64)
+    ours = enc.backbone(x)
+    # The same trunk run layer by layer in the default (contiguous NCHW) layout.
+    visual = load_clip("random", seed=3).visual.eval()
+    with torch.no_grad():
+        h = (x - enc.backbone.mean) / enc.backbone.std
+        for module in (visual.conv1, visual.bn1, visual.act1, visual.conv2, visual.bn2, visual.act2,
+                       visual.conv3, visual.bn3, visual.act3, visual.avgpool):
+            h = module(h)
+        expected = {}
+        for i in range(1, 5):
+            h = getattr(visual, f"layer{i}")(h)
+            expected[f"layer{i}"] = h
+    for level, feat in ours.items():
+        assert feat.is_contiguous()
+        assert torch.allclose(feat, expected[level], atol=1e-4, rtol=1e-4), level
+
+
+@pytest.mark.parametrize("with_mask", [False, True])
+def test_chunked_checkpointed_pointnet_equals_the_plain_one(with_mask):
+    from patchalign.encoders.regions import MiniPointNet
+
+    torch.manual_seed(0)
+    plain = MiniPointNet(16, hidden_dim=8)
+    chunked = MiniPointNet(16, hidden_dim=8, checkpoint_chunks=3)  # 10 groups: chunks of 4, 4, 2
+    chunked.load_state_dict(plain.state_dict())
+    offsets = torch.randn(2, 10, 5, 3)
+    mask = torch.rand(2, 10, 5) > 0.3 if with_mask else None
+    outs, grads = [], []
+    for net in (plain, chunked):
+        net.train()
+        x = offsets.clone().requires_grad_(True)
+        out = net(x, mask)
+        (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        outs.append(out.detach())
+        grads.append([x.grad] + [p.grad for p in net.parameters()])
+    assert torch.allclose(outs[0], outs[1], atol=1e-6)
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, atol=1e-5)

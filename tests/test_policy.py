@@ -75,6 +75,22 @@ def test_ddim_with_few_steps_runs_and_ddpm_refuses_skipping():
         PolicyConfig(sampler="ddpm", num_inference_steps=10)
 
 
+def test_ddim_spacing_decides_where_sampling_starts():
+    from patchalign.policy.diffusion import TrajectoryDiffusion
+
+    # 100 training steps, 10 DDIM steps: trailing starts at t = 99 (pure noise), leading at 90.
+    starts = {}
+    for spacing in ("trailing", "leading"):
+        diffusion = TrajectoryDiffusion(PolicyConfig(ddim_timestep_spacing=spacing, position_schedule="squaredcos_cap_v2"))
+        position, rotation = diffusion.samplers("ddim", 10)
+        assert position.timesteps.tolist() == rotation.timesteps.tolist()
+        starts[spacing] = position.timesteps.tolist()
+    assert starts["trailing"][0] == 99 and starts["trailing"][-1] == 9
+    assert starts["leading"][0] == 90 and starts["leading"][-1] == 0
+    with pytest.raises(ValueError, match="ddim_timestep_spacing"):
+        PolicyConfig(ddim_timestep_spacing="uniform")
+
+
 def test_relative_position_mode_outputs_absolute_positions():
     cfg = tiny_config(relative_position=True, horizon=2)
     policy = PatchAlignPolicy(cfg).eval()

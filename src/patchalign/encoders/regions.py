@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from patchalign.geometry import farthest_point_sample, gather, k_nearest, random_valid_subset
 
@@ -44,16 +45,34 @@ class MiniPointNet(nn.Module):
     The second stage's input is [pooled stage-1 feature, per-point stage-1 feature]; its first
     linear map is split into a per-group and a per-point part so the pooled feature is not
     copied to every point (same function, a fraction of the memory traffic).
+
+    ``checkpoint_chunks > 1``: in training with autograd on, the groups are processed in that
+    many chunks, each under activation checkpointing. Groups never interact, so the result and
+    the gradients are the same; only one chunk's activations live at a time (they are most of
+    a training step's memory).
     """
 
-    def __init__(self, out_dim: int, hidden_dim: int = 64):
+    def __init__(self, out_dim: int, hidden_dim: int = 64, checkpoint_chunks: int = 0):
         super().__init__()
+        self.checkpoint_chunks = checkpoint_chunks
         self.stage1 = nn.Sequential(nn.Linear(3, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
         self.stage2_group = nn.Linear(hidden_dim, 2 * hidden_dim, bias=False)
         self.stage2_point = nn.Linear(hidden_dim, 2 * hidden_dim)
         self.stage2 = nn.Sequential(nn.LayerNorm(2 * hidden_dim), nn.GELU(), nn.Linear(2 * hidden_dim, out_dim))
 
     def forward(self, offsets: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        groups = offsets.shape[1]
+        if self.checkpoint_chunks > 1 and groups > 1 and self.training and torch.is_grad_enabled():
+            size = -(-groups // self.checkpoint_chunks)
+            pieces = [
+                checkpoint(self._forward, offsets[:, i : i + size], None if mask is None else mask[:, i : i + size],
+                           use_reentrant=False)
+                for i in range(0, groups, size)
+            ]
+            return torch.cat(pieces, dim=1)
+        return self._forward(offsets, mask)
+
+    def _forward(self, offsets: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         h = self.stage1(offsets)  # (B, G, M, h)
         pooled = masked_max(h, mask, dim=-2)  # (B, G, h)
         h = self.stage2_point(h) + self.stage2_group(pooled).unsqueeze(-2)
@@ -87,13 +106,13 @@ class RegionEncoder(nn.Module):
     """Normalised cloud ``(B, N, 3)`` + validity ``(B, N)`` -> :class:`PointRegions`."""
 
     def __init__(self, *, num_points: int, num_regions: int, region_size: int, out_dim: int,
-                 offset_scale: float, hidden_dim: int = 64):
+                 offset_scale: float, hidden_dim: int = 64, checkpoint_chunks: int = 0):
         super().__init__()
         self.num_points = num_points
         self.num_regions = num_regions
         self.region_size = region_size
         self.offset_scale = offset_scale
-        self.pointnet = MiniPointNet(out_dim, hidden_dim)
+        self.pointnet = MiniPointNet(out_dim, hidden_dim, checkpoint_chunks)
 
     def group(
         self, xyz: torch.Tensor, valid: torch.Tensor, generators: list[torch.Generator] | None = None

@@ -50,6 +50,9 @@ class FrozenCLIPResNet(nn.Module):
         self.register_buffer("std", torch.tensor(CLIP_STD).view(1, 3, 1, 1), persistent=False)
         for param in self.parameters():
             param.requires_grad_(False)
+        # channels_last sends the 1x1 convs to oneDNN instead of the slow native path on CPU:
+        # RN50 alone 1.08x (fp32) / 1.2x (bf16) faster here, measured (BENCHMARKS.md).
+        self.to(memory_format=torch.channels_last)
         super().train(False)
 
     def train(self, mode: bool = True) -> "FrozenCLIPResNet":
@@ -58,14 +61,14 @@ class FrozenCLIPResNet(nn.Module):
 
     @torch.no_grad()
     def forward(self, rgb: torch.Tensor) -> dict[str, torch.Tensor]:
-        x = (rgb - self.mean) / self.std
+        x = ((rgb - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
         for module in self.stem:
             x = module(x)
         out = {}
         for name, layer in self.layers.items():
             x = layer(x)
             if name in self.levels:
-                out[name] = x
+                out[name] = x.contiguous()  # callers (cache, pyramid) get the ordinary layout
         return out
 
 

@@ -244,8 +244,13 @@ def run_ablation(args: argparse.Namespace) -> int:
         for seed in seeds:
             run_dir = out / variant / f"seed{seed}"
             run_dirs.setdefault(variant, {})[seed] = run_dir
-            train_run(args.preset, store, run_dir, variant, seed, minutes=args.budget_minutes,
-                      max_steps=args.max_steps, overrides=args.set or [])
+            summary = train_run(args.preset, store, run_dir, variant, seed, minutes=args.budget_minutes,
+                                max_steps=args.max_steps, overrides=args.set or [])
+            if summary.get("stopped_by") == "signal":
+                # An interrupted run must not be evaluated: its results would be reused as final.
+                log.warning("interrupted while training %s seed %d at step %s; rerun the same command to "
+                            "resume", variant, seed, summary.get("step"))
+                return 130
             result_path = run_dir / "eval" / "results.json"
             if result_path.is_file():
                 evals.setdefault(variant, {})[seed] = json.loads(result_path.read_text())

@@ -29,6 +29,7 @@ FUSION_VARIANTS = ("patchalign", "baseline", "patch_grid", "global_token", "glob
 FUSIONS_WITH_REGIONS = ("patchalign", "global_token", "global_injection")
 LANGUAGE_ENCODERS = ("clip", "minilm")
 SAMPLERS = ("ddpm", "ddim")
+DDIM_SPACINGS = ("trailing", "leading", "linspace")
 PATCH_XYZ_MODES = ("masked_mean", "nearest", "bilinear")
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 
@@ -108,6 +109,11 @@ class PolicyConfig:
     """M: nearest neighbours grouped per center."""
     region_dim: int = 128
     """d_g: width of a region feature (*choice*)."""
+    pointnet_checkpoint_chunks: int = 8
+    """Training only: run the region PointNet over this many chunks of groups, each under
+    activation checkpointing (exact: groups are independent). Its (B, K, M, 128) activations
+    are most of a step's memory: batch-16 peak 4.69 -> 2.91 GiB on CPU and no slower there
+    (BENCHMARKS.md). 0 or 1 = off (a GPU with memory to spare saves the recomputation)."""
     region_offset_scale: float = 5.0
     """Center-relative offsets (in normalised workspace units) are multiplied by this before the
     PointNet so that a typical group spans about [-1, 1] (*choice*)."""
@@ -142,6 +148,11 @@ class PolicyConfig:
     """Inference sampler: ``ddpm`` (the full chain, the paper's) or ``ddim``."""
     num_inference_steps: int = 0
     """Denoising steps at inference; 0 = ``num_train_timesteps`` (the full chain)."""
+    ddim_timestep_spacing: str = "trailing"
+    """Where DDIM's steps sit on the training schedule (diffusers' ``timestep_spacing``):
+    ``trailing`` starts at t = T - 1, where pure noise belongs; diffusers' default ``leading``
+    starts at T - T/k, a sample that should still hold some signal. Measured: trailing is the
+    most accurate 10-step variant (BENCHMARKS.md, accuracy versus steps)."""
 
     # --- loss -------------------------------------------------------------------------
     position_loss_weight: float = 30.0
@@ -202,6 +213,12 @@ class PolicyConfig:
             raise ValueError(f"unknown patch_xyz {self.patch_xyz!r}; expected one of {PATCH_XYZ_MODES}")
         if self.sampler not in SAMPLERS:
             raise ValueError(f"unknown sampler {self.sampler!r}; expected one of {SAMPLERS}")
+        if self.ddim_timestep_spacing not in DDIM_SPACINGS:
+            raise ValueError(
+                f"unknown ddim_timestep_spacing {self.ddim_timestep_spacing!r}; expected one of {DDIM_SPACINGS}"
+            )
+        if self.pointnet_checkpoint_chunks < 0:
+            raise ValueError(f"pointnet_checkpoint_chunks must be >= 0, got {self.pointnet_checkpoint_chunks}")
         for name in ("position_schedule", "rotation_schedule"):
             if getattr(self, name) not in BETA_SCHEDULES:
                 raise ValueError(f"unknown {name} {getattr(self, name)!r}; expected one of {BETA_SCHEDULES}")

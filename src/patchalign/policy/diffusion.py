@@ -22,6 +22,7 @@ class TrajectoryDiffusion:
 
     def __init__(self, config: PolicyConfig):
         self.num_train_timesteps = config.num_train_timesteps
+        self.ddim_timestep_spacing = config.ddim_timestep_spacing
         common = dict(num_train_timesteps=config.num_train_timesteps, prediction_type="epsilon", clip_sample=True)
         self.position = DDPMScheduler(beta_schedule=config.position_schedule, **common)
         self.rotation = DDPMScheduler(beta_schedule=config.rotation_schedule, **common)
@@ -55,7 +56,9 @@ class TrajectoryDiffusion:
         if kind == "ddpm":
             pair = (DDPMScheduler.from_config(self.position.config), DDPMScheduler.from_config(self.rotation.config))
         elif kind == "ddim":
-            pair = (DDIMScheduler.from_config(self.position.config), DDIMScheduler.from_config(self.rotation.config))
+            spacing = {"timestep_spacing": self.ddim_timestep_spacing}
+            pair = (DDIMScheduler.from_config(self.position.config, **spacing),
+                    DDIMScheduler.from_config(self.rotation.config, **spacing))
         else:
             raise ValueError(f"unknown sampler {kind!r}; expected 'ddpm' or 'ddim'")
         if not 1 <= steps <= self.num_train_timesteps:
