@@ -133,3 +133,46 @@ def test_chunked_checkpointed_pointnet_equals_the_plain_one(with_mask):
     assert torch.allclose(outs[0], outs[1], atol=1e-6)
     for a, b in zip(*grads):
         assert torch.allclose(a, b, atol=1e-5)
+
+
+class _Holder(torch.nn.Module):
+    """A TorchScript-able tree of tensors: the layout of OpenAI's ``RN50.pt`` archive."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x
+
+
+def _torchscript_archive(state: dict, path) -> None:
+    root = _Holder()
+    for key, value in state.items():
+        *parents, leaf = key.split(".")
+        node = root
+        for name in parents:
+            if not hasattr(node, name):
+                node.add_module(name, _Holder())
+            node = getattr(node, name)
+        node.register_buffer(leaf, value.clone())
+    torch.jit.save(torch.jit.script(root), str(path))
+
+
+def test_openai_torchscript_archive_loads_the_same_weights(tmp_path):
+    import open_clip
+
+    torch.manual_seed(7)
+    reference = open_clip.create_model("RN50-quickgelu", pretrained=None).eval()
+    # OpenAI's weights are fp16 values (open_clip's loader rounds through fp16), and its archive
+    # has no attention-mask buffer (open_clip's model registers one).
+    with torch.no_grad():
+        for tensor in reference.state_dict().values():
+            if tensor.is_floating_point():
+                tensor.copy_(tensor.half().float())
+    state = {k: v for k, v in reference.state_dict().items() if k != "attn_mask"}
+    path = tmp_path / "RN50.pt"
+    _torchscript_archive(state, path)
+    loaded = load_clip(str(path))
+    for key, value in reference.visual.state_dict().items():
+        assert torch.equal(loaded.visual.state_dict()[key], value), key
+    x = torch.rand(1, 3, 64, 64)
+    a = VisionEncoder(reference.visual, stride=8, out_channels=8).backbone(x)
+    b = VisionEncoder(loaded.visual, stride=8, out_channels=8).backbone(x)
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -100,7 +100,9 @@ def _load_cached(weights: str, seed: int, random_init: str) -> nn.Module:
             f"to OpenAI's RN50.pt / an open_clip RN50 state dict."
         )
     if _looks_like_torchscript(path):
-        model = open_clip.load_openai_model(str(path), device="cpu", jit=False)
+        # open_clip >= 3 always rebuilds a plain (non-TorchScript) model from the archive's
+        # state dict; precision fp32 undoes OpenAI's fp16 storage.
+        model = open_clip.load_openai_model(str(path), precision="fp32", device="cpu")
         return model.float().eval()
     if path.suffix == ".safetensors":
         from safetensors.torch import load_file
