@@ -1,9 +1,11 @@
 """A small policy memorises 4 samples: the loss falls by a large factor and sampled positions
-approach the targets (the whole train -> sample path works).
+land within a few cm of the targets (the whole train -> sample path works).
 
-Measured (1 thread, busy machine): the 20-step mean loss goes 32 -> 7-8 in 900 steps and the
-mean sampled position error falls from ~50 cm to 4-7 cm, fluctuating with the sampling noise;
-the bound below leaves room for that fluctuation and for other thread counts.
+Measured (1 thread, busy machine, 900 steps, one-cycle LR up to 2e-3): the 20-step mean loss
+goes ~32 -> 3.7-4.1 and the mean sampled position error (4 samples x 3 sampling seeds, full DDPM
+chain) falls from ~50 cm to 3.5-3.7 cm for two initialisation seeds; a constant LR of 1e-3
+left it at 4-7 cm and fluctuating (the last iterate of Adam at a high LR is noisy). The bounds
+leave room for other thread counts.
 """
 
 import pytest
@@ -12,6 +14,8 @@ import torch
 from conftest import make_batch, tiny_config
 from patchalign import PatchAlignPolicy
 
+STEPS = 900
+
 
 @pytest.mark.slow
 def test_policy_overfits_four_samples():
@@ -19,19 +23,24 @@ def test_policy_overfits_four_samples():
     cfg = tiny_config(num_train_timesteps=10)
     policy = PatchAlignPolicy(cfg)
     batch = make_batch(cfg, 4, seed=0)
-    optimizer = torch.optim.Adam(policy.trainable_parameters(), lr=1e-3)
+    optimizer = torch.optim.Adam(policy.trainable_parameters(), lr=2e-3)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=2e-3, total_steps=STEPS, pct_start=0.05)
     losses = []
-    for _ in range(900):
+    for _ in range(STEPS):
         loss = policy.compute_loss(batch)
         optimizer.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.trainable_parameters(), 1.0)
         optimizer.step()
+        schedule.step()
         losses.append(loss.item())
     first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
-    assert last < first / 3, (first, last)
+    assert last < first / 5, (first, last)
     policy.eval()
     observation = {k: v for k, v in batch.items() if k != "action"}
-    pred = policy.predict_action(observation, generator=torch.Generator().manual_seed(0))
-    error_cm = (pred[..., :3] - batch["action"][..., :3]).norm(dim=-1) * 100
-    assert error_cm.mean() < 15.0, error_cm.tolist()
+    errors = []
+    for seed in range(3):
+        pred = policy.predict_action(observation, generator=torch.Generator().manual_seed(seed))
+        errors.append((pred[..., :3] - batch["action"][..., :3]).norm(dim=-1).flatten() * 100)
+    error_cm = torch.stack(errors)  # (sampling seed, sample)
+    assert error_cm.mean() < 6.0, error_cm.tolist()
