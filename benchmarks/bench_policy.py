@@ -49,7 +49,8 @@ def apply_compile_pointnet(policy) -> int:
     import torch
 
     pointnet = policy.fusion.regions.pointnet
-    pointnet.forward = torch.compile(pointnet.forward, dynamic=False)
+    # The per-chunk body: the chunking/checkpointing wrapper stays eager.
+    pointnet._forward = torch.compile(pointnet._forward, dynamic=False)
     return 1
 
 

@@ -15,18 +15,29 @@ Benchmark readers (``patchalign.data.readers``) convert external formats into
 :class:`Episode` objects and are imported on their own.
 """
 
-from patchalign.data.augment import RandomRescale, random_rescale, rescale_rgb_pcd
-from patchalign.data.episode import POSE_DIM, Episode, pcd_from_depth
-from patchalign.data.sampler import (
-    EpisodeDataset,
-    EpochSampler,
-    SamplerConfig,
-    collate_samples,
-    resample_path,
-    split_episodes,
-)
-from patchalign.data.store import CorruptEpisodeError, EpisodeMeta, EpisodeStore, SkippedEpisode
-from patchalign.data.synthetic import make_synthetic_episode, make_synthetic_store
+from __future__ import annotations
+
+import importlib
+
+# Names are resolved on first use: the command-line parser imports ``patchalign.data.readers.cli``
+# (and with it this package), and importing torch and zarr here made ``patchalign --help`` slow.
+_LAZY = {
+    "RandomRescale": "augment", "random_rescale": "augment", "rescale_rgb_pcd": "augment",
+    "POSE_DIM": "episode", "Episode": "episode", "pcd_from_depth": "episode",
+    "EpisodeDataset": "sampler", "EpochSampler": "sampler", "SamplerConfig": "sampler",
+    "collate_samples": "sampler", "resample_path": "sampler", "split_episodes": "sampler",
+    "CorruptEpisodeError": "store", "EpisodeMeta": "store", "EpisodeStore": "store", "SkippedEpisode": "store",
+    "make_synthetic_episode": "synthetic", "make_synthetic_store": "synthetic",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f"patchalign.data.{_LAZY[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'patchalign.data' has no attribute {name!r}")
+
 
 __all__ = [
     "POSE_DIM",
