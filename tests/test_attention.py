@@ -46,3 +46,25 @@ def test_key_mask_removes_tokens():
     garbage = ctx.clone()
     garbage[0, 6:] = 1e3
     assert torch.allclose(attn(x, context=ctx, key_valid=valid), attn(x, context=garbage, key_valid=valid), atol=1e-5)
+
+
+def test_block_with_fewer_queries_equals_the_first_rows_of_the_full_block():
+    from patchalign.policy.attention import AttentionBlock
+
+    torch.manual_seed(2)
+    block = AttentionBlock(48, 4, 12, cross=False, cond_dim=48).double()
+    for p in block.parameters():  # the AdaLN modulation starts at zero: make it matter
+        torch.nn.init.normal_(p, std=0.2)
+    rotary = RotaryPositionEncoding3D(12, scale=10.0)
+    x, pos, cond = torch.randn(2, 30, 48).double(), torch.rand(2, 30, 3).double(), torch.randn(2, 48).double()
+    valid = torch.rand(2, 30) > 0.2
+    valid[:, :3] = True
+    full = block(x, cond, rotary_x=rotary(pos), key_valid=valid)
+    few = block(x, cond, rotary_x=rotary(pos), key_valid=valid, num_queries=3)
+    assert few.shape == (2, 3, 48)
+    assert torch.allclose(few, full[:, :3], atol=1e-10)
+    # the other tokens still act as keys/values: changing one changes the queried rows
+    x2 = x.clone()
+    x2[:, 10] += torch.randn(48).double()  # (a constant shift would vanish in the LayerNorm)
+    valid[:, 10] = True
+    assert (block(x2, cond, rotary_x=rotary(pos), key_valid=valid, num_queries=3) - few).abs().max() > 1e-4

@@ -93,6 +93,7 @@ class Attention(nn.Module):
         rotary_x: tuple[torch.Tensor, torch.Tensor] | None = None,
         rotary_context: tuple[torch.Tensor, torch.Tensor] | None = None,
         key_valid: torch.Tensor | None = None,
+        num_queries: int | None = None,
     ) -> torch.Tensor:
         """
         Args:
@@ -100,6 +101,9 @@ class Attention(nn.Module):
             context / context_kv: cross-attention context ``(B, S, C)`` or its projected k, v.
             rotary_x / rotary_context: (cos, sin) from :class:`RotaryPositionEncoding3D`.
             key_valid: ``(B, S)`` bool; False keys are ignored.
+            num_queries: self-attention only: only the first ``n`` tokens query (all N are
+                keys/values); the output is ``(B, n, C)``, equal to the first n rows of the
+                full output.
         """
         qk_width = self.heads * self.qk_dim
         if self.cross:
@@ -111,11 +115,12 @@ class Attention(nn.Module):
             k, v = context_kv
         else:
             qkv = self.qkv(x)
-            q = self._split(qkv[..., :qk_width], self.qk_dim)
+            q = self._split(qkv[:, :num_queries, :qk_width], self.qk_dim)
             k = self._split(qkv[..., qk_width: 2 * qk_width], self.qk_dim)
             v = self._split(qkv[..., 2 * qk_width:], self.v_dim)
             if rotary_x is not None:
                 k = apply_rotary(k, *rotary_x)
+                rotary_x = tuple(r[:, :, :num_queries] for r in rotary_x)
         if rotary_x is not None:
             q = apply_rotary(q, *rotary_x)
         mask = None if key_valid is None else key_valid[:, None, None, :]
@@ -182,10 +187,18 @@ class AttentionBlock(nn.Module):
         rotary_x=None,
         rotary_context=None,
         key_valid: torch.Tensor | None = None,
+        num_queries: int | None = None,
     ) -> torch.Tensor:
+        """``(B, N, C)`` -> ``(B, N, C)``, or ``(B, n, C)`` with ``num_queries=n`` (self-attention
+        only): the first n tokens' outputs, all N tokens as keys/values. A last layer whose other
+        outputs nobody reads skips their attention rows and feed-forward (exact)."""
+        if num_queries is not None and self.norm_context is not None:
+            raise ValueError("num_queries applies to self-attention blocks only")
         if self.norm_context is not None and context_kv is None:
             context_kv = self.project_context(context, rotary_context)
-        x = x + self.attn(
-            self.norm_attn(x, cond), context_kv=context_kv, rotary_x=rotary_x, key_valid=key_valid
+        attn = self.attn(
+            self.norm_attn(x, cond), context_kv=context_kv, rotary_x=rotary_x, key_valid=key_valid,
+            num_queries=num_queries,
         )
+        x = x[:, :num_queries] + attn
         return x + self.ffn(self.norm_ffn(x, cond))

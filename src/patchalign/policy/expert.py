@@ -178,12 +178,15 @@ class ActionExpert(nn.Module):
         seq_valid = torch.cat([ctx.context_valid.new_ones(x.shape[0], length), ctx.context_valid], dim=1)
         seq_rotary = self.rotary(seq_xyz)
 
-        def run(layers: nn.ModuleList, h: torch.Tensor) -> torch.Tensor:
-            for layer in layers:
-                h = layer(h, cond, rotary_x=seq_rotary, key_valid=seq_valid)
+        def run(layers: nn.ModuleList, h: torch.Tensor, last_queries: int | None = None) -> torch.Tensor:
+            for i, layer in enumerate(layers):
+                queries = last_queries if i == len(layers) - 1 else None
+                h = layer(h, cond, rotary_x=seq_rotary, key_valid=seq_valid, num_queries=queries)
             return h
 
         seq = run(self.self_layers, seq)
-        pos = run(self.position_layers, seq)[:, :length]
-        rot = run(self.rotation_layers, seq)[:, :length]
+        # Only the trajectory tokens' outputs of the two heads are read: their last layers
+        # compute just those rows (the context tokens still serve as keys and values).
+        pos = run(self.position_layers, seq, length)[:, :length]
+        rot = run(self.rotation_layers, seq, length)[:, :length]
         return self.position_out(pos), self.rotation_out(rot), self.openness_out(rot)
