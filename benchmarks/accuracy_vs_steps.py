@@ -203,9 +203,11 @@ def plot(summary: dict[str, dict[str, float]], latency: dict[str, dict[str, floa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    spacings = sorted({sp for s, _, sp in variants if s == "ddim"})
-    curves = {sp: sorted((k, variant_name(("ddim", k, sp))) for s, k, p in variants if s == "ddim" and p == sp)
-              for sp in spacings}
+    # One curve per few-step sampler and spacing.
+    kinds = sorted({(s, sp) for s, _, sp in variants if s != "ddpm"})
+    curves = {f"{s.upper() if s == 'ddim' else 'DPM-Solver++'} ({sp or 'policy default'} spacing)":
+              sorted((k, variant_name((s, k, sp))) for s2, k, p in variants if s2 == s and p == sp)
+              for s, sp in kinds}
     ddpm = [(k, variant_name((s, k, p))) for s, k, p in variants if s == "ddpm"]
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
     for ax, metric, label in ((axes[0], "position_error_cm", "position error (cm), mean ± 95% CI"),
@@ -215,7 +217,7 @@ def plot(summary: dict[str, dict[str, float]], latency: dict[str, dict[str, floa
             ys = [summary[v][metric] for _, v in ddim]
             es = [1.96 * summary[v][f"{metric}_sem"] for _, v in ddim]
             ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, color=f"C{i}",
-                        label=f"DDIM ({sp or 'policy default'} spacing)")
+                        label=sp)
         for k, v in ddpm:
             ax.axhline(summary[v][metric], color="C3", linestyle="--", label=f"DDPM full chain ({k} steps)")
             ax.errorbar([k], [summary[v][metric]], yerr=[1.96 * summary[v][f"{metric}_sem"]], marker="s",
@@ -228,7 +230,7 @@ def plot(summary: dict[str, dict[str, float]], latency: dict[str, dict[str, floa
     ax = axes[2]
     for i, (sp, ddim) in enumerate(curves.items()):
         ax.plot([k for k, _ in ddim], [latency[v]["median_s"] * 1e3 for _, v in ddim], marker="o", color=f"C{i}",
-                label=f"DDIM ({sp or 'policy default'} spacing)")
+                label=sp)
     for k, v in ddpm:
         ax.plot([k], [latency[v]["median_s"] * 1e3], marker="s", color="C3", linestyle="none",
                 label=f"DDPM full chain ({k} steps)")
@@ -283,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
                              "a diffusers timestep_spacing (leading, trailing, linspace) and/or 'clipped' "
                              "(use_clipped_model_output), e.g. 'trailing,clipped,trailing+clipped'. An experiment: "
                              "the policy's own DDIM is always evaluated too")
+    parser.add_argument("--samplers", default="ddim", help="few-step samplers: ddim and/or dpmsolver")
     parser.add_argument("--seeds", type=int, default=3, help="sampling seeds per sample")
     parser.add_argument("--max-samples", type=int, default=0, help="validation samples used (0: all)")
     parser.add_argument("--batch-size", type=int, default=16)
@@ -308,7 +311,11 @@ def main(argv: list[str] | None = None) -> int:
     bad = [sp for sp in spacings[1:] if any(o not in DDIM_OPTIONS for o in sp.split("+"))]
     if bad:
         parser.error(f"unknown DDIM option(s) in {bad}; combine {', '.join(DDIM_OPTIONS)} with '+'")
-    variants: list[Variant] = [("ddpm", full, "")] + [("ddim", k, sp) for sp in spacings for k in steps]
+    samplers = [x.strip() for x in args.samplers.split(",") if x.strip()]
+    if not samplers or any(x not in ("ddim", "dpmsolver") for x in samplers):
+        parser.error(f"--samplers takes ddim and/or dpmsolver, got {args.samplers!r}")
+    variants: list[Variant] = [("ddpm", full, "")] + [(x, k, "") for x in samplers for k in steps]
+    variants += [("ddim", k, sp) for sp in spacings[1:] for k in steps]
     reference = f"ddpm-{full}"
     print(f"checkpoint {folder} (step {info['checkpoint_step']}), {info['val_samples']} validation samples "
           f"from {info['val_episodes']} episodes; samplers {[variant_name(v) for v in variants]}", flush=True)

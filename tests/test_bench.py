@@ -103,7 +103,7 @@ def test_run_benchmarks_covers_every_variant(policy, tmp_path):
         assert {f"train b2 {precision}", f"train b2 {precision} cached"} <= names
         # 50 >= the 10-step chain: skipped; the full chain is DDPM.
         assert {f"predict b1 ddpm-10 {precision}", f"predict b1 ddim-5 {precision}",
-                f"predict b1 ddim-3 {precision}"} <= names
+                f"predict b1 ddim-3 {precision}", f"predict b1 dpmsolver-5 {precision}"} <= names
         assert f"predict b1 ddim-50 {precision}" not in names
     assert {"predict b1 ddpm-10 fp32 recompute", "predict b2 ddim-3 fp32", "encode b1 fp32"} <= names
     assert any(n.startswith("fps b1") for n in names) and any(n.startswith("knn b1") for n in names)

@@ -81,14 +81,42 @@ def test_ddim_spacing_decides_where_sampling_starts():
     # 100 training steps, 10 DDIM steps: trailing starts at t = 99 (pure noise), leading at 90.
     starts = {}
     for spacing in ("trailing", "leading"):
-        diffusion = TrajectoryDiffusion(PolicyConfig(ddim_timestep_spacing=spacing, position_schedule="squaredcos_cap_v2"))
+        diffusion = TrajectoryDiffusion(PolicyConfig(timestep_spacing=spacing, position_schedule="squaredcos_cap_v2"))
         position, rotation = diffusion.samplers("ddim", 10)
         assert position.timesteps.tolist() == rotation.timesteps.tolist()
         starts[spacing] = position.timesteps.tolist()
     assert starts["trailing"][0] == 99 and starts["trailing"][-1] == 9
     assert starts["leading"][0] == 90 and starts["leading"][-1] == 0
-    with pytest.raises(ValueError, match="ddim_timestep_spacing"):
-        PolicyConfig(ddim_timestep_spacing="uniform")
+    with pytest.raises(ValueError, match="timestep_spacing"):
+        PolicyConfig(timestep_spacing="uniform")
+
+
+@pytest.mark.parametrize("kind,steps", [("ddpm", 10), ("ddim", 4), ("dpmsolver", 4), ("dpmsolver", 10)])
+def test_samplers_return_the_sample_an_exact_noise_oracle_points_to(kind, steps):
+    from patchalign.policy.diffusion import TrajectoryDiffusion
+
+    # With the exact noise of a known x0 at every step, each sampler must land on x0: this checks
+    # our configuration of diffusers' schedulers (betas, spacing, clipping/thresholding).
+    diffusion = TrajectoryDiffusion(tiny_config(num_train_timesteps=10))
+    g = torch.Generator().manual_seed(0)
+    for scheduler, train, dim in zip(diffusion.samplers(kind, steps), (diffusion.position, diffusion.rotation), (3, 6)):
+        target = torch.rand(4, 2, dim, generator=g) * 1.6 - 0.8
+        x = torch.randn(4, 2, dim, generator=g)
+        alpha_bar = train.alphas_cumprod
+        for t in scheduler.timesteps:
+            eps = (x - alpha_bar[t].sqrt() * target) / (1 - alpha_bar[t]).sqrt()
+            x = scheduler.step(eps, t, x, generator=g).prev_sample
+        assert torch.allclose(x, target, atol=1e-4), (kind, steps, (x - target).abs().max())
+
+
+def test_dpmsolver_predictions_are_valid_actions():
+    cfg = tiny_config(num_train_timesteps=10)
+    policy = PatchAlignPolicy(cfg).eval()
+    batch = make_batch(cfg, 2, with_action=False)
+    for steps in (3, 10):
+        act = policy.predict_action(batch, sampler="dpmsolver", num_inference_steps=steps)
+        assert torch.isfinite(act).all()
+        assert torch.allclose(act[..., 3:7].norm(dim=-1), torch.ones(2, 1), atol=1e-5)
 
 
 def test_relative_position_mode_outputs_absolute_positions():

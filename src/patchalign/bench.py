@@ -315,7 +315,8 @@ def bench_predict(policy: "PatchAlignPolicy", config: "PolicyConfig", *, steps: 
     fns: dict[str, Callable[[], object]] = {}
     params: dict[str, dict[str, Any]] = {}
     for precision in precisions:
-        variants = [("ddpm", full)] + [("ddim", k) for k in ddim_step_counts(config, steps)]
+        few = ddim_step_counts(config, steps)
+        variants = [("ddpm", full)] + [("ddim", k) for k in few] + [("dpmsolver", k) for k in few]
         for sampler, k in variants:
             name = f"predict b1 {sampler}-{k} {precision}"
             fns[name] = lambda s=sampler, k=k, p=precision: _predict(policy, one, s, k, p)

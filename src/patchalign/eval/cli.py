@@ -205,7 +205,7 @@ def register(subparsers) -> None:
     p.add_argument("--max-steps", type=int, help="Meta-World: episode step limit (default 500)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
-    p.add_argument("--sampler", choices=("ddpm", "ddim"))
+    p.add_argument("--sampler", choices=("ddpm", "ddim", "dpmsolver"))
     p.add_argument("--num-inference-steps", type=int)
     p.add_argument("--dataset-dir", help="CALVIN: the data set split (its .hydra config builds the env)")
     p.set_defaults(func=run_eval)

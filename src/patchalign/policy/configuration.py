@@ -28,8 +28,8 @@ FUSION_VARIANTS = ("patchalign", "baseline", "patch_grid", "global_token", "glob
 
 FUSIONS_WITH_REGIONS = ("patchalign", "global_token", "global_injection")
 LANGUAGE_ENCODERS = ("clip", "minilm")
-SAMPLERS = ("ddpm", "ddim")
-DDIM_SPACINGS = ("trailing", "leading", "linspace")
+SAMPLERS = ("ddpm", "ddim", "dpmsolver")
+TIMESTEP_SPACINGS = ("trailing", "leading", "linspace")
 PATCH_XYZ_MODES = ("masked_mean", "nearest", "bilinear")
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 
@@ -145,14 +145,17 @@ class PolicyConfig:
     position_schedule: str = "scaled_linear"
     rotation_schedule: str = "squaredcos_cap_v2"
     sampler: str = "ddpm"
-    """Inference sampler: ``ddpm`` (the full chain, the paper's) or ``ddim``."""
+    """Inference sampler: ``ddpm`` (the full chain, the paper's), ``ddim`` (deterministic, few
+    steps) or ``dpmsolver`` (diffusers' DPM-Solver++, second order, few steps)."""
     num_inference_steps: int = 0
     """Denoising steps at inference; 0 = ``num_train_timesteps`` (the full chain)."""
-    ddim_timestep_spacing: str = "trailing"
-    """Where DDIM's steps sit on the training schedule (diffusers' ``timestep_spacing``):
+    timestep_spacing: str = "trailing"
+    """Where the few-step samplers' (DDIM, DPM-Solver) steps sit on the training schedule
+    (diffusers' ``timestep_spacing``):
     ``trailing`` starts at t = T - 1, where pure noise belongs; diffusers' default ``leading``
-    starts at T - T/k, a sample that should still hold some signal. Measured: trailing is the
-    most accurate 10-step variant (BENCHMARKS.md, accuracy versus steps)."""
+    starts at T - T/k, a sample that should still hold some signal. Measured (BENCHMARKS.md,
+    accuracy versus steps): trailing is slightly better at 10 and 25 steps on both checkpoints,
+    leading better at 3 and 5 steps on the Meta-World one."""
 
     # --- loss -------------------------------------------------------------------------
     position_loss_weight: float = 30.0
@@ -213,9 +216,9 @@ class PolicyConfig:
             raise ValueError(f"unknown patch_xyz {self.patch_xyz!r}; expected one of {PATCH_XYZ_MODES}")
         if self.sampler not in SAMPLERS:
             raise ValueError(f"unknown sampler {self.sampler!r}; expected one of {SAMPLERS}")
-        if self.ddim_timestep_spacing not in DDIM_SPACINGS:
+        if self.timestep_spacing not in TIMESTEP_SPACINGS:
             raise ValueError(
-                f"unknown ddim_timestep_spacing {self.ddim_timestep_spacing!r}; expected one of {DDIM_SPACINGS}"
+                f"unknown timestep_spacing {self.timestep_spacing!r}; expected one of {TIMESTEP_SPACINGS}"
             )
         if self.pointnet_checkpoint_chunks < 0:
             raise ValueError(f"pointnet_checkpoint_chunks must be >= 0, got {self.pointnet_checkpoint_chunks}")

@@ -2,17 +2,18 @@
 
 Positions and 6D rotations are noised with separate schedules (position ``scaled_linear``,
 rotation ``squaredcos_cap_v2`` by default) but one shared time step per sample; the model
-predicts the noise (epsilon). Inference runs the full DDPM chain, or DDIM with fewer steps
-(built from the same betas, so it samples the model the DDPM chain was trained for).
+predicts the noise (epsilon). Inference runs the full DDPM chain, or DDIM / DPM-Solver++ with
+fewer steps (built from the same betas, so they sample the model the DDPM chain was trained for).
 The schedulers are diffusers'.
 """
 
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import torch
-from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
 
 from patchalign.policy.configuration import PolicyConfig
 
@@ -22,7 +23,7 @@ class TrajectoryDiffusion:
 
     def __init__(self, config: PolicyConfig):
         self.num_train_timesteps = config.num_train_timesteps
-        self.ddim_timestep_spacing = config.ddim_timestep_spacing
+        self.timestep_spacing = config.timestep_spacing
         common = dict(num_train_timesteps=config.num_train_timesteps, prediction_type="epsilon", clip_sample=True)
         self.position = DDPMScheduler(beta_schedule=config.position_schedule, **common)
         self.rotation = DDPMScheduler(beta_schedule=config.rotation_schedule, **common)
@@ -51,18 +52,33 @@ class TrajectoryDiffusion:
             self.rotation.add_noise(rotation, noise_rotation, timesteps),
         )
 
-    def samplers(self, kind: str, steps: int) -> tuple[DDPMScheduler | DDIMScheduler, DDPMScheduler | DDIMScheduler]:
+    def samplers(self, kind: str, steps: int) -> tuple[Any, Any]:
         """A (position, rotation) pair of schedulers with ``steps`` inference steps set."""
         if kind == "ddpm":
             pair = (DDPMScheduler.from_config(self.position.config), DDPMScheduler.from_config(self.rotation.config))
         elif kind == "ddim":
-            spacing = {"timestep_spacing": self.ddim_timestep_spacing}
+            spacing = {"timestep_spacing": self.timestep_spacing}
             pair = (DDIMScheduler.from_config(self.position.config, **spacing),
                     DDIMScheduler.from_config(self.rotation.config, **spacing))
+        elif kind == "dpmsolver":
+            # Multistep DPM-Solver++ (2nd order) on the same betas; it keeps a history of model
+            # outputs, so every prediction gets fresh instances (as for the other samplers).
+            # thresholding with sample_max_value=1 is plain clipping of the x0 estimate to
+            # [-1, 1], what clip_sample does for DDPM/DDIM: near t = T the squaredcos schedule
+            # has alpha ~ 1e-3, and an unclipped x0 = (x - sigma*eps) / alpha explodes.
+            solver = dict(algorithm_type="dpmsolver++", solver_order=2, lower_order_final=True,
+                          thresholding=True, sample_max_value=1.0, timestep_spacing=self.timestep_spacing)
+            pair = (DPMSolverMultistepScheduler.from_config(self.position.config, **solver),
+                    DPMSolverMultistepScheduler.from_config(self.rotation.config, **solver))
         else:
-            raise ValueError(f"unknown sampler {kind!r}; expected 'ddpm' or 'ddim'")
+            raise ValueError(f"unknown sampler {kind!r}; expected 'ddpm', 'ddim' or 'dpmsolver'")
         if not 1 <= steps <= self.num_train_timesteps:
             raise ValueError(f"inference steps must be in [1, {self.num_train_timesteps}], got {steps}")
         for scheduler in pair:
             scheduler.set_timesteps(steps)
+            timesteps = scheduler.timesteps.tolist()
+            if len(set(timesteps)) != len(timesteps):
+                # A repeated step is a zero-length solver step (NaN in DPM-Solver).
+                raise ValueError(f"{steps} {kind} steps with {self.timestep_spacing!r} spacing repeat a timestep "
+                                 f"({timesteps}); use timestep_spacing='trailing' or 'leading'")
         return pair
