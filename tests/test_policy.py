@@ -190,3 +190,11 @@ def test_missing_weights_file_is_named(tmp_path):
         PatchAlignPolicy(tiny_config(backbone_weights=str(tmp_path / "nope.pt")))
     with pytest.raises(FileNotFoundError, match="config.json"):
         PatchAlignPolicy.from_pretrained(tmp_path)
+
+
+def test_configs_saved_under_a_renamed_field_still_load():
+    old = {**PolicyConfig().to_dict(), "ddim_timestep_spacing": "leading"}
+    del old["timestep_spacing"]
+    assert PolicyConfig.from_dict(old).timestep_spacing == "leading"
+    with pytest.raises(ValueError, match="unknown PolicyConfig field"):
+        PolicyConfig.from_dict({**PolicyConfig().to_dict(), "no_such_field": 1})

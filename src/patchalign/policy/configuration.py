@@ -30,6 +30,8 @@ FUSIONS_WITH_REGIONS = ("patchalign", "global_token", "global_injection")
 LANGUAGE_ENCODERS = ("clip", "minilm")
 SAMPLERS = ("ddpm", "ddim", "dpmsolver")
 TIMESTEP_SPACINGS = ("trailing", "leading", "linspace")
+# Old name -> current name, so that saved checkpoints keep loading.
+RENAMED_FIELDS = {"ddim_timestep_spacing": "timestep_spacing"}
 PATCH_XYZ_MODES = ("masked_mean", "nearest", "bilinear")
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 
@@ -283,6 +285,10 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "PolicyConfig":
+        data = dict(data)
+        for old, new in RENAMED_FIELDS.items():  # configs saved before a field was renamed
+            if old in data and new not in data:
+                data[new] = data.pop(old)
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
