@@ -409,3 +409,11 @@ def test_cli_sigterm_stops_with_a_checkpoint(tmp_path):
     last = out / "checkpoints" / "last"
     assert int(os.readlink(last)) == summary["step"]
     assert ckpt.load_training_state(last)["step"] == summary["step"]
+
+
+def test_train_configs_saved_under_a_renamed_model_field_still_load():
+    from patchalign.train.config import TrainConfig, load_preset
+
+    data = load_preset("smoke").to_dict()
+    data["model"]["ddim_timestep_spacing"] = data["model"].pop("timestep_spacing")
+    assert TrainConfig.from_dict(data).model.timestep_spacing == load_preset("smoke").model.timestep_spacing

@@ -19,7 +19,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from patchalign.policy.configuration import PolicyConfig
+from patchalign.policy.configuration import RENAMED_FIELDS, PolicyConfig
 
 # Validation metrics where lower is better (what ``best_metric`` may name). The first four are
 # loss terms; the last two need ``val_sample_actions``.
@@ -193,6 +193,8 @@ class TrainConfig:
         for name, section_cls in sections.items():
             if name in data and isinstance(data[name], dict):
                 fields = {f.name for f in dataclasses.fields(section_cls)}
+                if name == "model":
+                    fields |= set(RENAMED_FIELDS)  # PolicyConfig.from_dict maps them
                 bad = sorted(set(data[name]) - fields)
                 if bad:
                     raise ValueError(f"unknown {name} field(s): {bad}")
