@@ -94,6 +94,14 @@ def variant_name(variant: Variant) -> str:
 DDIM_OPTIONS = ("leading", "trailing", "linspace", "clipped")
 
 
+def _is_eta(option: str) -> bool:
+    """``etaX``: DDIM with eta = X (0 deterministic, 1 ancestral sampling)."""
+    try:
+        return option.startswith("eta") and float(option[3:]) >= 0
+    except ValueError:
+        return False
+
+
 @contextlib.contextmanager
 def ddim_spacing(policy: PatchAlignPolicy, spacing: str):
     """Temporarily build the policy's DDIM schedulers differently (an experiment, not a setting).
@@ -104,7 +112,8 @@ def ddim_spacing(policy: PatchAlignPolicy, spacing: str):
     starts there (Lin et al. 2024, "Common diffusion noise schedules and sample steps are
     flawed"). ``clipped`` passes ``use_clipped_model_output=True`` to every step: with
     ``clip_sample`` the update then uses the noise implied by the *clipped* x0 estimate instead
-    of the raw prediction, so x0 and epsilon stay consistent at high noise.
+    of the raw prediction, so x0 and epsilon stay consistent at high noise. ``etaX`` sets DDIM's
+    eta (0 = deterministic, the policy's; 1 = ancestral sampling over the same sub-sequence).
     """
     if not spacing:
         yield
@@ -112,7 +121,8 @@ def ddim_spacing(policy: PatchAlignPolicy, spacing: str):
     from diffusers import DDIMScheduler
 
     options = spacing.split("+")
-    timestep_spacing = next((o for o in options if o != "clipped"), None)
+    timestep_spacing = next((o for o in options if o != "clipped" and not o.startswith("eta")), None)
+    eta = next((float(o[3:]) for o in options if o.startswith("eta")), 0.0)
     diffusion = policy.diffusion
     original = diffusion.samplers
 
@@ -123,9 +133,14 @@ def ddim_spacing(policy: PatchAlignPolicy, spacing: str):
         pair = tuple(DDIMScheduler.from_config(s.config, **overrides) for s in (diffusion.position, diffusion.rotation))
         for scheduler in pair:
             scheduler.set_timesteps(steps)
+            extra = {}
             if "clipped" in options:
+                extra["use_clipped_model_output"] = True
+            if eta:
+                extra["eta"] = eta  # DDIM's stochasticity: 1 = the ancestral (DDPM-like) update
+            if extra:
                 step = scheduler.step
-                scheduler.step = lambda *a, _step=step, **k: _step(*a, use_clipped_model_output=True, **k)
+                scheduler.step = lambda *a, _step=step, _extra=extra, **k: _step(*a, **_extra, **k)
         return pair
 
     diffusion.samplers = samplers
@@ -283,7 +298,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spacings", default="",
                         help="also evaluate DDIM built differently, comma-separated; each a '+'-joined set of "
                              "a diffusers timestep_spacing (leading, trailing, linspace) and/or 'clipped' "
-                             "(use_clipped_model_output), e.g. 'trailing,clipped,trailing+clipped'. An experiment: "
+                             "(use_clipped_model_output) and/or etaX (DDIM eta = X), e.g. "
+                             "'trailing,clipped,trailing+eta1'. An experiment: "
                              "the policy's own DDIM is always evaluated too")
     parser.add_argument("--samplers", default="ddim", help="few-step samplers: ddim and/or dpmsolver")
     parser.add_argument("--seeds", type=int, default=3, help="sampling seeds per sample")
@@ -308,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
     if skipped:
         print(f"note: DDIM step counts {skipped} are >= the {full}-step training chain and are skipped")
     spacings = [""] + [sp.strip() for sp in args.spacings.split(",") if sp.strip()]
-    bad = [sp for sp in spacings[1:] if any(o not in DDIM_OPTIONS for o in sp.split("+"))]
+    bad = [sp for sp in spacings[1:] if any(o not in DDIM_OPTIONS and not _is_eta(o) for o in sp.split("+"))]
     if bad:
         parser.error(f"unknown DDIM option(s) in {bad}; combine {', '.join(DDIM_OPTIONS)} with '+'")
     samplers = [x.strip() for x in args.samplers.split(",") if x.strip()]

@@ -265,3 +265,26 @@ def test_angle_distance_known_values_and_small_angles() -> None:
     assert float(quaternion_angle_distance(torch.tensor([0.0, 0, 0, 1]), q32, order="xyzw")) == pytest.approx(
         1e-3, rel=1e-3
     )
+
+
+def test_degenerate_6d_raises_for_data_and_is_completed_for_samples() -> None:
+    import warnings as _warnings
+
+    from patchalign.geometry.rotations import rotation_6d_to_matrix
+
+    d6 = torch.tensor([[1.0, 1.0, 1.0, 1.0, 1.0, 1.0],      # parallel columns (both clipped to a corner)
+                       [1.0, 1.0, 1.0, 1.0, 1.0, 1.0001],   # nearly parallel
+                       [0.0, 0.0, 0.0, 0.3, -0.2, 0.9],     # zero first column
+                       [0.6, 0.0, 0.8, 0.0, 1.0, 0.0]])     # a proper one
+    with pytest.raises(ValueError, match="parallel"):
+        rotation_6d_to_matrix(d6[:1])
+    with _warnings.catch_warnings(record=True) as caught:
+        _warnings.simplefilter("always")
+        r = rotation_6d_to_matrix(d6, degenerate="complete")
+    assert len(caught) == 2
+    eye = torch.eye(3).expand(4, 3, 3)
+    assert torch.allclose(r.transpose(-1, -2) @ r, eye, atol=1e-5)
+    assert torch.allclose(torch.linalg.det(r), torch.ones(4), atol=1e-5)
+    # the first column still follows a1 where a1 is usable, and proper inputs are untouched
+    assert torch.allclose(r[:2, :, 0], torch.full((2, 3), 3 ** -0.5), atol=1e-6)
+    assert torch.allclose(r[3], rotation_6d_to_matrix(d6[3:]), atol=1e-7)

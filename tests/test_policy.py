@@ -85,19 +85,23 @@ def test_ddim_spacing_decides_where_sampling_starts():
         position, rotation = diffusion.samplers("ddim", 10)
         assert position.timesteps.tolist() == rotation.timesteps.tolist()
         starts[spacing] = position.timesteps.tolist()
+    assert PolicyConfig().timestep_spacing == "leading"
     assert starts["trailing"][0] == 99 and starts["trailing"][-1] == 9
     assert starts["leading"][0] == 90 and starts["leading"][-1] == 0
     with pytest.raises(ValueError, match="timestep_spacing"):
         PolicyConfig(timestep_spacing="uniform")
 
 
-@pytest.mark.parametrize("kind,steps", [("ddpm", 10), ("ddim", 4), ("dpmsolver", 4), ("dpmsolver", 10)])
-def test_samplers_return_the_sample_an_exact_noise_oracle_points_to(kind, steps):
+@pytest.mark.parametrize("kind,steps,options", [
+    ("ddpm", 10, {}), ("ddim", 4, {"eta": 0.0}), ("ddim", 4, {"eta": 1.0}), ("dpmsolver", 4, {}), ("dpmsolver", 10, {}),
+])
+def test_samplers_return_the_sample_an_exact_noise_oracle_points_to(kind, steps, options):
     from patchalign.policy.diffusion import TrajectoryDiffusion
 
     # With the exact noise of a known x0 at every step, each sampler must land on x0: this checks
     # our configuration of diffusers' schedulers (betas, spacing, clipping/thresholding).
-    diffusion = TrajectoryDiffusion(tiny_config(num_train_timesteps=10))
+    # (trailing: diffusers' DPM-Solver "leading" spacing repeats t = 0 when steps ~ T)
+    diffusion = TrajectoryDiffusion(tiny_config(num_train_timesteps=10, timestep_spacing="trailing"))
     g = torch.Generator().manual_seed(0)
     for scheduler, train, dim in zip(diffusion.samplers(kind, steps), (diffusion.position, diffusion.rotation), (3, 6)):
         target = torch.rand(4, 2, dim, generator=g) * 1.6 - 0.8
@@ -105,12 +109,15 @@ def test_samplers_return_the_sample_an_exact_noise_oracle_points_to(kind, steps)
         alpha_bar = train.alphas_cumprod
         for t in scheduler.timesteps:
             eps = (x - alpha_bar[t].sqrt() * target) / (1 - alpha_bar[t]).sqrt()
-            x = scheduler.step(eps, t, x, generator=g).prev_sample
+            x = scheduler.step(eps, t, x, generator=g, **options).prev_sample
         assert torch.allclose(x, target, atol=1e-4), (kind, steps, (x - target).abs().max())
 
 
 def test_dpmsolver_predictions_are_valid_actions():
-    cfg = tiny_config(num_train_timesteps=10)
+    with pytest.raises(ValueError, match="repeat a timestep"):
+        PatchAlignPolicy(tiny_config(num_train_timesteps=10)).eval().predict_action(
+            make_batch(tiny_config(), 1, with_action=False), sampler="dpmsolver", num_inference_steps=10)
+    cfg = tiny_config(num_train_timesteps=10, timestep_spacing="trailing")
     policy = PatchAlignPolicy(cfg).eval()
     batch = make_batch(cfg, 2, with_action=False)
     for steps in (3, 10):
@@ -198,3 +205,23 @@ def test_configs_saved_under_a_renamed_field_still_load():
     assert PolicyConfig.from_dict(old).timestep_spacing == "leading"
     with pytest.raises(ValueError, match="unknown PolicyConfig field"):
         PolicyConfig.from_dict({**PolicyConfig().to_dict(), "no_such_field": 1})
+
+
+def test_ddim_eta_reaches_the_scheduler(monkeypatch):
+    from diffusers import DDIMScheduler
+
+    seen = []
+    original = DDIMScheduler.step
+
+    def step(self, *args, **kwargs):
+        seen.append(kwargs.get("eta"))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(DDIMScheduler, "step", step)
+    for eta in (0.0, 1.0):
+        cfg = tiny_config(sampler="ddim", num_inference_steps=3, ddim_eta=eta)
+        PatchAlignPolicy(cfg).eval().predict_action(make_batch(cfg, 1, with_action=False))
+        assert seen and set(seen) == {eta}
+        seen.clear()
+    with pytest.raises(ValueError, match="ddim_eta"):
+        PolicyConfig(ddim_eta=1.5)

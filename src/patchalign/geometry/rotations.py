@@ -15,6 +15,7 @@ right-handed rotation by angle a about the axis.
 
 from __future__ import annotations
 
+import warnings
 from typing import Literal
 
 import torch
@@ -266,7 +267,7 @@ def matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
     return torch.cat((R[..., :, 0], R[..., :, 1]), dim=-1)
 
 
-def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
+def rotation_6d_to_matrix(d6: torch.Tensor, *, degenerate: str = "raise") -> torch.Tensor:
     """Rotation matrices from 6D vectors by Gram-Schmidt.
 
     Column 1 is a1 / |a1|; column 2 is a2 with its column-1 part removed,
@@ -275,24 +276,49 @@ def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
 
     Args:
         d6: (..., 6) = [a1 (3), a2 (3)].
+        degenerate: what a 6D vector that defines no rotation (a1 = 0, or a2
+            (nearly) parallel to a1) gets: ``"raise"`` (data, labels) or
+            ``"complete"`` (a sampler's output, which must always be an action):
+            a zero a1 becomes the x axis, and a2 the coordinate axis least
+            aligned with a1, both with a warning.
 
     Returns:
         (..., 3, 3) rotation matrices.
 
     Raises:
-        ValueError: NaN/inf, a zero first column, or a2 parallel to a1.
+        ValueError: NaN/inf, or (``degenerate="raise"``) a zero first column or a2
+        parallel to a1.
     """
+    if degenerate not in ("raise", "complete"):
+        raise ValueError(f"degenerate must be 'raise' or 'complete', got {degenerate!r}")
     _check_last_dim(d6, 6, "d6")
     _check_finite(d6, "d6")
+    complete = degenerate == "complete"
     a1, a2 = d6[..., :3], d6[..., 3:]
     n1 = torch.linalg.vector_norm(a1, dim=-1, keepdim=True)
-    if bool((n1 < _DEGENERATE_NORM).any()):
-        raise ValueError("d6 has a zero first column; it does not define a rotation")
+    bad1 = n1 < _DEGENERATE_NORM
+    if bool(bad1.any()):
+        if not complete:
+            raise ValueError("d6 has a zero first column; it does not define a rotation")
+        warnings.warn(f"{int(bad1.sum())} 6D rotation(s) with a zero first column completed", stacklevel=2)
+        a1 = torch.where(bad1, torch.tensor([1.0, 0.0, 0.0], dtype=d6.dtype, device=d6.device), a1)
+        n1 = torch.linalg.vector_norm(a1, dim=-1, keepdim=True)
     b1 = a1 / n1
     u2 = a2 - (b1 * a2).sum(dim=-1, keepdim=True) * b1
     n2 = torch.linalg.vector_norm(u2, dim=-1, keepdim=True)
-    if bool((n2 < _DEGENERATE_NORM).any()):
-        raise ValueError("d6 has its second column parallel to the first; it does not define a rotation")
+    # Relative to |a2|: a nearly parallel pair (within ~0.06 deg) is degenerate too, since its
+    # Gram-Schmidt is dominated by rounding (an exactly parallel pair leaves |u2| ~ 1e-7 |a2|
+    # in float32, and the "rotation" would fail a check downstream with a confusing message).
+    limit = torch.clamp(1e-3 * torch.linalg.vector_norm(a2, dim=-1, keepdim=True), min=_DEGENERATE_NORM)
+    bad2 = n2 < limit
+    if bool(bad2.any()):
+        if not complete:
+            raise ValueError("d6 has its second column parallel to the first; it does not define a rotation")
+        warnings.warn(f"{int(bad2.sum())} 6D rotation(s) with parallel columns completed", stacklevel=2)
+        axis = torch.nn.functional.one_hot(b1.abs().argmin(dim=-1), 3).to(d6.dtype)
+        other = axis - (b1 * axis).sum(dim=-1, keepdim=True) * b1
+        u2 = torch.where(bad2, other, u2)
+        n2 = torch.linalg.vector_norm(u2, dim=-1, keepdim=True)
     b2 = u2 / n2
     b3 = torch.linalg.cross(b1, b2, dim=-1)
     return torch.stack((b1, b2, b3), dim=-1)
@@ -303,10 +329,12 @@ def quaternion_to_rotation_6d(q: torch.Tensor, *, order: QuaternionOrder) -> tor
     return matrix_to_rotation_6d(quaternion_to_matrix(q, order=order))
 
 
-def rotation_6d_to_quaternion(d6: torch.Tensor, *, order: QuaternionOrder) -> torch.Tensor:
-    """(..., 6) rotation representation -> (..., 4) unit quaternions in ``order``, w >= 0."""
+def rotation_6d_to_quaternion(d6: torch.Tensor, *, order: QuaternionOrder, degenerate: str = "raise") -> torch.Tensor:
+    """(..., 6) rotation representation -> (..., 4) unit quaternions in ``order``, w >= 0.
+
+    ``degenerate``: see :func:`rotation_6d_to_matrix`."""
     _check_order(order)
-    return matrix_to_quaternion(rotation_6d_to_matrix(d6), order=order)
+    return matrix_to_quaternion(rotation_6d_to_matrix(d6, degenerate=degenerate), order=order)
 
 
 def quaternion_angle_distance(

@@ -151,13 +151,18 @@ class PolicyConfig:
     steps) or ``dpmsolver`` (diffusers' DPM-Solver++, second order, few steps)."""
     num_inference_steps: int = 0
     """Denoising steps at inference; 0 = ``num_train_timesteps`` (the full chain)."""
-    timestep_spacing: str = "trailing"
+    ddim_eta: float = 1.0
+    """DDIM's stochasticity: 0 = the deterministic ODE sampler, 1 = ancestral sampling over the
+    same few steps (fresh noise at each, like the DDPM chain). Measured on a Meta-World
+    checkpoint's held-out set (BENCHMARKS.md, accuracy versus steps): with eta = 1, 5 and 10
+    steps are as accurate as the 50-step DDPM chain; deterministic DDIM (eta = 0) is not
+    (+0.7 cm and +2.4 deg at 10 steps)."""
+    timestep_spacing: str = "leading"
     """Where the few-step samplers' (DDIM, DPM-Solver) steps sit on the training schedule
-    (diffusers' ``timestep_spacing``):
-    ``trailing`` starts at t = T - 1, where pure noise belongs; diffusers' default ``leading``
-    starts at T - T/k, a sample that should still hold some signal. Measured (BENCHMARKS.md,
-    accuracy versus steps): trailing is slightly better at 10 and 25 steps on both checkpoints,
-    leading better at 3 and 5 steps on the Meta-World one."""
+    (diffusers' ``timestep_spacing``): ``leading`` (diffusers' default) starts at T - T/k,
+    ``trailing`` at T - 1. Measured with DDIM eta = 1: leading is as good or better (5 steps:
+    +0.07 vs +0.56 deg against the full chain); for deterministic DDIM trailing was slightly
+    better at 10 steps."""
 
     # --- loss -------------------------------------------------------------------------
     position_loss_weight: float = 30.0
@@ -222,6 +227,8 @@ class PolicyConfig:
             raise ValueError(
                 f"unknown timestep_spacing {self.timestep_spacing!r}; expected one of {TIMESTEP_SPACINGS}"
             )
+        if not 0.0 <= self.ddim_eta <= 1.0:
+            raise ValueError(f"ddim_eta must be in [0, 1], got {self.ddim_eta}")
         if self.pointnet_checkpoint_chunks < 0:
             raise ValueError(f"pointnet_checkpoint_chunks must be >= 0, got {self.pointnet_checkpoint_chunks}")
         for name in ("position_schedule", "rotation_schedule"):

@@ -80,5 +80,5 @@ class TrajectoryDiffusion:
             if len(set(timesteps)) != len(timesteps):
                 # A repeated step is a zero-length solver step (NaN in DPM-Solver).
                 raise ValueError(f"{steps} {kind} steps with {self.timestep_spacing!r} spacing repeat a timestep "
-                                 f"({timesteps}); use timestep_spacing='trailing' or 'leading'")
+                                 f"({timesteps}); use fewer steps or timestep_spacing='trailing'")
         return pair

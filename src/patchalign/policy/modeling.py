@@ -219,6 +219,7 @@ class PatchAlignPolicy(nn.Module):
         current = batch["gripper_history"][:, -1, :3].float()
         ctx = self.encode(batch)
         pos_sched, rot_sched = self.diffusion.samplers(kind, steps)
+        step_options = {"eta": cfg.ddim_eta} if kind == "ddim" else {}
         shape = (b, cfg.horizon)
         xyz = torch.randn(*shape, 3, device=device, generator=generator)
         rot = torch.randn(*shape, 6, device=device, generator=generator)
@@ -230,9 +231,11 @@ class PatchAlignPolicy(nn.Module):
             eps_xyz, eps_rot, openness_logit = self.expert.denoise(
                 torch.cat([xyz, rot], dim=-1), timestep, ctx, self._scene_xyz(xyz, current)
             )
-            xyz = pos_sched.step(eps_xyz.float(), t, xyz, generator=generator).prev_sample
-            rot = rot_sched.step(eps_rot.float(), t, rot, generator=generator).prev_sample
-        quaternion = rotation_6d_to_quaternion(rot, order="xyzw")
+            xyz = pos_sched.step(eps_xyz.float(), t, xyz, generator=generator, **step_options).prev_sample
+            rot = rot_sched.step(eps_rot.float(), t, rot, generator=generator, **step_options).prev_sample
+        # A sampled 6D vector may be degenerate (e.g. both columns clipped to the same corner of
+        # [-1, 1]^6 by an untrained model); a prediction must still be a valid action.
+        quaternion = rotation_6d_to_quaternion(rot, order="xyzw", degenerate="complete")
         openness = torch.sigmoid(openness_logit.float())
         return torch.cat([self._world_xyz(xyz, current), quaternion, openness], dim=-1)
 
