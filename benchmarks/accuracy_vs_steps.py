@@ -122,7 +122,7 @@ def ddim_spacing(policy: PatchAlignPolicy, spacing: str):
 
     options = spacing.split("+")
     timestep_spacing = next((o for o in options if o != "clipped" and not o.startswith("eta")), None)
-    eta = next((float(o[3:]) for o in options if o.startswith("eta")), 0.0)
+    eta = next((float(o[3:]) for o in options if o.startswith("eta")), None)
     diffusion = policy.diffusion
     original = diffusion.samplers
 
@@ -136,11 +136,11 @@ def ddim_spacing(policy: PatchAlignPolicy, spacing: str):
             extra = {}
             if "clipped" in options:
                 extra["use_clipped_model_output"] = True
-            if eta:
-                extra["eta"] = eta  # DDIM's stochasticity: 1 = the ancestral (DDPM-like) update
+            if eta is not None:
+                extra["eta"] = eta  # overrides the policy's ddim_eta
             if extra:
                 step = scheduler.step
-                scheduler.step = lambda *a, _step=step, _extra=extra, **k: _step(*a, **_extra, **k)
+                scheduler.step = lambda *a, _step=step, _extra=extra, **k: _step(*a, **{**k, **_extra})
         return pair
 
     diffusion.samplers = samplers
