@@ -30,12 +30,16 @@ def masked_max(x: torch.Tensor, mask: torch.Tensor | None, dim: int) -> torch.Te
 
     A group with no valid member gets zeros (its token is masked downstream anyway).
     """
-    # max(dim).values, not amax: same forward, but its backward is one scatter instead of
-    # amax's four passes over the (B, K, M, D) tensor (1.14-1.18x on the PointNet, measured).
+    # With autograd: max(dim).values, whose backward is one scatter instead of amax's four
+    # passes over the (B, K, M, D) tensor (1.14-1.18x on the PointNet's forward + backward).
+    # Without: amax, whose forward skips the indices (~8x faster on (1, 1024, 32, 128) here).
+    def reduce(t: torch.Tensor) -> torch.Tensor:
+        return t.max(dim=dim).values if t.requires_grad else t.amax(dim=dim)
+
     if mask is None:
-        return x.max(dim=dim).values
+        return reduce(x)
     filled = x.masked_fill(~mask.unsqueeze(-1), float("-inf"))
-    out = filled.max(dim=dim).values
+    out = reduce(filled)
     return torch.where(torch.isfinite(out), out, torch.zeros_like(out))
 
 

@@ -17,7 +17,7 @@ A prediction encodes the context once and reuses it for every step of the sample
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from torch import nn
@@ -58,6 +58,17 @@ class ExpertContext:
     context_valid: torch.Tensor
     history: torch.Tensor
     injected: torch.Tensor | None
+
+    def float(self) -> "ExpertContext":
+        """The same context with every floating tensor in fp32 (e.g. encoded under bf16 autocast)."""
+        def cast(value):
+            if isinstance(value, torch.Tensor):
+                return value.float() if value.is_floating_point() else value
+            if isinstance(value, (list, tuple)):
+                return type(value)(cast(v) for v in value)
+            return value
+
+        return ExpertContext(**{f.name: cast(getattr(self, f.name)) for f in fields(self)})
 
 
 def sample_context(scene: SceneTokens, fraction: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

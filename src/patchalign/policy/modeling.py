@@ -15,6 +15,7 @@ masked out of every stage.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -217,7 +218,17 @@ class PatchAlignPolicy(nn.Module):
             raise ValueError("the DDPM sampler runs the full chain; use sampler='ddim' for fewer steps")
         device = batch["rgb"].device
         current = batch["gripper_history"][:, -1, :3].float()
-        ctx = self.encode(batch)
+        # On CPU under bf16 autocast only the encoding gains (convolutions, large matmuls); a
+        # denoising step is op-overhead bound and bf16 only adds casts (measured 1.2x slower
+        # per step at batch 1), so the steps run in fp32 on the encoded context.
+        fp32_steps = device.type == "cpu" and torch.is_autocast_enabled("cpu")
+
+        def observe() -> ExpertContext:
+            ctx = self.encode(batch)
+            return ctx.float() if fp32_steps else ctx
+
+        steps_precision = torch.autocast("cpu", enabled=False) if fp32_steps else contextlib.nullcontext()
+        ctx = observe()
         pos_sched, rot_sched = self.diffusion.samplers(kind, steps)
         step_options = {"eta": cfg.ddim_eta} if kind == "ddim" else {}
         shape = (b, cfg.horizon)
@@ -226,11 +237,12 @@ class PatchAlignPolicy(nn.Module):
         openness_logit = None
         for t in pos_sched.timesteps:
             if not reuse_context:
-                ctx = self.encode(batch)
+                ctx = observe()
             timestep = torch.full((b,), int(t), device=device, dtype=torch.long)
-            eps_xyz, eps_rot, openness_logit = self.expert.denoise(
-                torch.cat([xyz, rot], dim=-1), timestep, ctx, self._scene_xyz(xyz, current)
-            )
+            with steps_precision:
+                eps_xyz, eps_rot, openness_logit = self.expert.denoise(
+                    torch.cat([xyz, rot], dim=-1), timestep, ctx, self._scene_xyz(xyz, current)
+                )
             xyz = pos_sched.step(eps_xyz.float(), t, xyz, generator=generator, **step_options).prev_sample
             rot = rot_sched.step(eps_rot.float(), t, rot, generator=generator, **step_options).prev_sample
         # A sampled 6D vector may be degenerate (e.g. both columns clipped to the same corner of
