@@ -38,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("runs", type=_named, nargs="+", help="NAME=RUN (run folder or checkpoint)")
     parser.add_argument("--sampler", default=None, help="override the checkpoints' sampler (ddpm, ddim, dpmsolver)")
     parser.add_argument("--steps", type=int, default=0, help="inference steps (0: each checkpoint's own)")
+    parser.add_argument("--ddim-eta", type=float, help="override the checkpoints' model.ddim_eta")
+    parser.add_argument("--timestep-spacing", help="override the checkpoints' model.timestep_spacing")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--max-samples", type=int, default=64)
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
@@ -51,14 +53,18 @@ def main(argv: list[str] | None = None) -> int:
     errors: dict[str, dict[str, np.ndarray]] = {}
     for name, path in runs:
         folder = checkpoint_folder(path)
-        policy = PatchAlignPolicy.from_pretrained(folder).eval()
+        # Sampling settings only: the same for every checkpoint, so the comparison is fair.
+        overrides = {k: v for k, v in (("ddim_eta", args.ddim_eta), ("timestep_spacing", args.timestep_spacing))
+                     if v is not None}
+        policy = PatchAlignPolicy.from_pretrained(folder, **overrides).eval()
         sampler = args.sampler or policy.config.sampler
         steps = args.steps or policy.config.inference_steps
         variant = (sampler, steps, "")
         result = evaluate(policy, dataset, [variant], seeds=args.seeds, batch_size=16,
                           max_samples=args.max_samples, precision=args.precision)
         errors[name] = next(iter(result.values()))
-        print(f"{name}: {folder} ({sampler}-{steps})", flush=True)
+        print(f"{name}: {folder} ({sampler}-{steps}, eta {policy.config.ddim_eta}, "
+              f"{policy.config.timestep_spacing} spacing)", flush=True)
     summary = summarise(errors, runs[0][0])
     lines = [f"| policy | position err cm (Δ vs {runs[0][0]} ± 95 % CI) | rotation err deg (Δ ± CI) | "
              "openness acc (Δ ± CI) |", "|---|---|---|---|"]

@@ -203,6 +203,7 @@ def test_configs_saved_under_a_renamed_field_still_load():
     old = {**PolicyConfig().to_dict(), "ddim_timestep_spacing": "leading"}
     del old["timestep_spacing"]
     assert PolicyConfig.from_dict(old).timestep_spacing == "leading"
+    assert PolicyConfig.from_dict({**old, "timestep_spacing": "trailing"}).timestep_spacing == "trailing"
     with pytest.raises(ValueError, match="unknown PolicyConfig field"):
         PolicyConfig.from_dict({**PolicyConfig().to_dict(), "no_such_field": 1})
 

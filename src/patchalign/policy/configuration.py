@@ -294,8 +294,9 @@ class PolicyConfig:
     def from_dict(cls, data: dict[str, Any]) -> "PolicyConfig":
         data = dict(data)
         for old, new in RENAMED_FIELDS.items():  # configs saved before a field was renamed
-            if old in data and new not in data:
-                data[new] = data.pop(old)
+            if old in data:
+                value = data.pop(old)
+                data.setdefault(new, value)  # an explicit current name (an override) wins
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
