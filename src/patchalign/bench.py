@@ -40,11 +40,12 @@ import platform
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator
+from typing import TYPE_CHECKING, Any, Callable
+
+from patchalign import atomic
 
 if TYPE_CHECKING:  # heavy imports stay inside functions (``patchalign --help`` must be fast)
     import torch
@@ -465,15 +466,20 @@ def _reset_peak_rss() -> bool:
         return False
 
 
-def _peak_rss_since_reset_bytes() -> int | None:
+def _proc_kib_field(path: str, key: str) -> int | None:
+    """Bytes of a ``key: N kB`` line of a /proc file; None where there is none (not Linux)."""
     try:
-        with open("/proc/self/status") as fh:
+        with open(path) as fh:
             for line in fh:
-                if line.startswith("VmHWM:"):
+                if line.startswith(f"{key}:"):
                     return int(line.split()[1]) * 1024
     except OSError:
         pass
     return None
+
+
+def _peak_rss_since_reset_bytes() -> int | None:
+    return _proc_kib_field("/proc/self/status", "VmHWM")
 
 
 def memory_child(config_dict: dict[str, Any], batch: int, precision: str, steps: int, device: str,
@@ -528,14 +534,7 @@ def memory_child(config_dict: dict[str, Any], batch: int, precision: str, steps:
 
 
 def _available_memory_bytes() -> int | None:
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
+    return _proc_kib_field("/proc/meminfo", "MemAvailable")
 
 
 def bench_memory(config: "PolicyConfig", *, batches: list[int], precision: str = "fp32", device: str = "cpu",
@@ -713,7 +712,7 @@ def profile_train(policy: "PatchAlignPolicy", config: "PolicyConfig", *, batch: 
             optimizer.step()
     table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=top)
     if out_dir is not None:
-        _write_text(out_dir / f"profile{tag}_train_b{batch}_{precision}.txt", table)
+        atomic.write_text_atomic(out_dir / f"profile{tag}_train_b{batch}_{precision}.txt", table)
     return dict(kind="train", batch=batch, precision=precision, total_s=total, load=load_average(),
                 modules=_profile_summary(best, total), profiler_events=len(prof.events()), top_ops=table)
 
@@ -742,7 +741,7 @@ def profile_predict(policy: "PatchAlignPolicy", config: "PolicyConfig", *, sampl
         _predict(policy, one, sampler, steps, precision)
     table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=top)
     if out_dir is not None:
-        _write_text(out_dir / f"profile{tag}_predict_{sampler}{steps}_{precision}.txt", table)
+        atomic.write_text_atomic(out_dir / f"profile{tag}_predict_{sampler}{steps}_{precision}.txt", table)
     aten_ops = sum(1 for e in prof.events() if e.name.startswith("aten::"))
     return dict(kind="predict", batch=1, sampler=sampler, steps=steps, precision=precision, total_s=total,
                 load=load_average(), modules=_profile_summary(best, total), profiler_events=len(prof.events()),
@@ -750,17 +749,9 @@ def profile_predict(policy: "PatchAlignPolicy", config: "PolicyConfig", *, sampl
 
 
 # --------------------------------------------------------------------------- output
-def _write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
-
-
 def write_json_atomic(path: Path, payload: dict[str, Any]) -> None:
-    """Write ``payload`` as JSON to a temporary file beside ``path`` and rename it into place."""
-    _write_text(Path(path), json.dumps(payload, indent=2, default=str))
+    """Write ``payload`` as JSON (non-JSON values as ``str``), atomically."""
+    atomic.write_json_atomic(path, payload, default=str)
 
 
 def _ratio_base(rows: list[dict[str, Any]], row: dict[str, Any]) -> dict[str, Any] | None:

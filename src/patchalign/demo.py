@@ -33,27 +33,14 @@ def _ensure_rendering() -> None:
 
 
 def _train_variant(store: Path, run_dir: Path, fusion: str, minutes: float, seed: int, overrides: list[str]) -> dict:
-    from patchalign.train.checkpoint import resolve_checkpoint
     from patchalign.train.config import apply_overrides, load_preset
-    from patchalign.train.trainer import Trainer
+    from patchalign.train.trainer import fit_once
 
     config = apply_overrides(load_preset("metaworld_cpu"), [
         f"data.store={json.dumps(str(store))}", f"model.fusion={json.dumps(fusion)}",
         f"time_budget_minutes={minutes}", f"seed={seed}", *overrides,
     ])
-    done = run_dir / "train_summary.json"
-    if done.is_file():
-        log.info("%s: training already finished (%s)", fusion, done)
-        return json.loads(done.read_text())
-    resume = None
-    try:
-        resume = resolve_checkpoint(run_dir)
-    except FileNotFoundError:
-        pass
-    summary = Trainer(config, run_dir, resume=resume).fit()
-    if summary.get("stopped_by") != "signal":
-        done.write_text(json.dumps(summary, indent=2))
-    return summary
+    return fit_once(config, run_dir)
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -95,7 +82,11 @@ def run_demo(args: argparse.Namespace) -> int:
                   f"{(train_minutes * 60 + eval_seconds) / 60:.1f}); rerun with a larger --budget-minutes")
             break
         run_dir = out / "runs" / fusion
-        _train_variant(store, run_dir, fusion, train_minutes, args.seed, args.set or [])
+        summary = _train_variant(store, run_dir, fusion, train_minutes, args.seed, args.set or [])
+        if summary.get("stopped_by") == "signal":
+            # An unfinished checkpoint must not be evaluated: its results would be reused as final.
+            print(f"interrupted while training {fusion}; rerun the same command to resume")
+            return 130
         report_dir = run_dir / "eval"
         if (report_dir / "results.json").is_file():
             reports[fusion] = json.loads((report_dir / "results.json").read_text())

@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from patchalign.atomic import write_json_atomic
 from patchalign.eval.report import population_std
 
 log = logging.getLogger(__name__)
@@ -45,38 +46,19 @@ PAPER_RLBENCH_MEANS = {"baseline": 78.4, "patch_grid": 85.3, "global_token": 78.
                        "patchalign": 88.7}
 
 
-def _atomic_json(path: Path, data: Any) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    tmp.replace(path)
-
-
 def train_run(preset: str, store: Path, run_dir: Path, fusion: str, seed: int, *, minutes: float,
               max_steps: int | None, overrides: list[str]) -> dict[str, Any]:
     """Train one (variant, seed); resumes an interrupted run, skips a finished one."""
-    from patchalign.train.checkpoint import resolve_checkpoint
     from patchalign.train.config import apply_overrides, load_preset
-    from patchalign.train.trainer import Trainer
+    from patchalign.train.trainer import fit_once
 
-    done = run_dir / "train_summary.json"
-    if done.is_file():
-        return json.loads(done.read_text())
     sets = [f"data.store={json.dumps(str(store))}", f"model.fusion={json.dumps(fusion)}", f"seed={seed}",
             "progress=false", *overrides]
     if minutes:
         sets.append(f"time_budget_minutes={minutes}")
     if max_steps:
         sets.append(f"max_steps={max_steps}")
-    config = apply_overrides(load_preset(preset), sets)
-    try:
-        resume = resolve_checkpoint(run_dir)
-    except FileNotFoundError:
-        resume = None
-    summary = Trainer(config, run_dir, resume=resume).fit()
-    if summary.get("stopped_by") != "signal":
-        run_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_json(done, summary)
-    return summary
+    return fit_once(apply_overrides(load_preset(preset), sets), run_dir)
 
 
 def evaluate_offline(checkpoint: Path, *, seed: int, success_cm: float, max_samples: int = 64) -> dict[str, Any]:
@@ -275,7 +257,7 @@ def run_ablation(args: argparse.Namespace) -> int:
     results["meta"] = {"benchmark": args.benchmark, "preset": args.preset, "budget_minutes": args.budget_minutes,
                        "max_steps": args.max_steps, "episodes": args.episodes, "seeds": seeds,
                        "store": str(store), "wall_minutes_this_call": round((time.monotonic() - started) / 60, 1)}
-    _atomic_json(out / "results.json", results)
+    write_json_atomic(out / "results.json", results)
     (out / "table3.md").write_text(table3(results))
     (out / "table1.md").write_text(table1(results))
     plot(results, run_dirs, out)

@@ -28,11 +28,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import uuid
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from patchalign.atomic import atomic_write, write_text_atomic
 
 __all__ = ["Aggregate", "TaskScore", "aggregate", "population_std", "render_markdown", "write_report"]
 
@@ -175,16 +176,6 @@ def _plot(results: Mapping[str, Any], path: Path, title: str) -> None:
     fig.savefig(path, format="png", dpi=120)
 
 
-def _atomic_write(path: Path, writer: Any) -> None:
-    temp = path.with_name(f".tmp-{path.name}-{uuid.uuid4().hex[:8]}")
-    try:
-        writer(temp)
-        os.replace(temp, path)
-    except BaseException:
-        temp.unlink(missing_ok=True)
-        raise
-
-
 def write_report(results: Mapping[str, Any], out_dir: str | os.PathLike, *, title: str) -> dict[str, Path]:
     """Write ``results.json``, ``results.md`` and ``results.png`` to ``out_dir``.
 
@@ -205,7 +196,7 @@ def write_report(results: Mapping[str, Any], out_dir: str | os.PathLike, *, titl
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"json": out / "results.json", "markdown": out / "results.md", "plot": out / "results.png"}
-    _atomic_write(paths["json"], lambda p: p.write_text(text))
-    _atomic_write(paths["markdown"], lambda p: p.write_text(markdown))
-    _atomic_write(paths["plot"], lambda p: _plot(results, p, title))
+    write_text_atomic(paths["json"], text)
+    write_text_atomic(paths["markdown"], markdown)
+    atomic_write(paths["plot"], lambda p: _plot(results, p, title))
     return paths

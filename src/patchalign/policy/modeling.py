@@ -19,7 +19,6 @@ import contextlib
 import json
 import logging
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +27,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from patchalign.atomic import atomic_write
 from patchalign.encoders.clip_weights import fingerprint, is_random, load_clip
 from patchalign.encoders.language import build_language_encoder
 from patchalign.encoders.vision import VisionEncoder
@@ -277,8 +277,8 @@ class PatchAlignPolicy(nn.Module):
             "format": FORMAT, "version": FORMAT_VERSION, "config": self.config.to_dict(),
             "frozen_fingerprint": self.frozen_fingerprint(), "includes_frozen": include_frozen,
         }
-        _atomic_write(directory / WEIGHTS_NAME, lambda p: save_file(state, str(p), metadata={"format": FORMAT}))
-        _atomic_write(directory / CONFIG_NAME, lambda p: Path(p).write_text(json.dumps(meta, indent=2, sort_keys=True)))
+        atomic_write(directory / WEIGHTS_NAME, lambda p: save_file(state, str(p), metadata={"format": FORMAT}))
+        atomic_write(directory / CONFIG_NAME, lambda p: Path(p).write_text(json.dumps(meta, indent=2, sort_keys=True)))
         return directory
 
     @classmethod
@@ -326,16 +326,3 @@ def _sample_generators(batch: dict[str, Any], device: torch.device) -> list[torc
     if len(seeds) != len(batch["instruction"]):
         raise ValueError(f"batch['sample_seeds'] must hold one seed per sample, got {len(seeds)}")
     return [torch.Generator(device=device).manual_seed(int(s)) for s in seeds]
-
-
-def _atomic_write(path: Path, write) -> None:
-    """Write to a temporary file beside ``path`` and rename it into place."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

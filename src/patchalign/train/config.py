@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import types
 import typing
 from dataclasses import dataclass, field
@@ -19,6 +18,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from patchalign.atomic import write_json_atomic
 from patchalign.policy.configuration import RENAMED_FIELDS, PolicyConfig
 
 # Validation metrics where lower is better (what ``best_metric`` may name). The first four are
@@ -203,10 +203,7 @@ class TrainConfig:
 
     def save(self, path: str | Path) -> None:
         """Write the configuration as JSON (temp file + rename: never half-written)."""
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True))
-        os.replace(tmp, path)
+        write_json_atomic(path, self.to_dict(), sort_keys=True)
 
 
 # --- presets --------------------------------------------------------------------------------

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import inspect
+import json
 import logging
 import math
 import os
@@ -41,6 +42,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from patchalign.atomic import write_json_atomic
 from patchalign.data import EpisodeDataset, EpisodeStore, EpochSampler, SamplerConfig, collate_samples, split_episodes
 from patchalign.data.augment import rescale_rgb_pcd
 from patchalign.geometry import quaternion_angle_distance
@@ -542,6 +544,32 @@ RESUME_RUN_FIELDS = ("max_steps", "time_budget_minutes", "log_every", "val_every
 RESUME_DATA_FIELDS = ("store", "num_workers", "skip_corrupt")
 # Run fields that change the arithmetic: allowed, but the continuation is no longer bit-identical.
 _NUMERIC_RUN_FIELDS = ("precision", "feature_cache_dtype", "compile")
+
+
+SUMMARY_NAME = "train_summary.json"
+
+
+def fit_once(config: TrainConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
+    """Train ``config`` in ``run_dir`` to the end, once, across any number of calls.
+
+    A finished run (its ``train_summary.json``) is not rerun; an interrupted one resumes from
+    ``checkpoints/last``. The summary is written (atomically) only when training ended on its
+    own: a run stopped by a signal (``stopped_by == "signal"``) is unfinished, and callers must
+    not treat its checkpoint as final.
+    """
+    run_dir = Path(run_dir)
+    done = run_dir / SUMMARY_NAME
+    if done.is_file():
+        log.info("training already finished (%s)", done)
+        return json.loads(done.read_text())
+    try:
+        resume = ckpt.resolve_checkpoint(run_dir)
+    except FileNotFoundError:
+        resume = None
+    summary = Trainer(config, run_dir, resume=resume).fit()
+    if summary.get("stopped_by") != "signal":
+        write_json_atomic(done, summary)
+    return summary
 
 
 def config_differences(saved: TrainConfig, given: TrainConfig) -> dict[str, tuple[Any, Any]]:

@@ -16,8 +16,9 @@ import argparse
 import functools
 import json
 import logging
-import os
 from typing import Any
+
+from patchalign.atomic import write_text_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -87,7 +88,7 @@ def run_collect(args: argparse.Namespace) -> int:
     for report in reports:
         print(report.summary())
     if args.report:
-        _write_text_atomic(args.report, json.dumps([r.to_dict() for r in reports], indent=2))
+        write_text_atomic(args.report, json.dumps([r.to_dict() for r in reports], indent=2))
     incomplete = [r.task for r in reports if not r.complete]
     if incomplete:
         logger.error("incomplete tasks: %s", ", ".join(incomplete))
@@ -109,10 +110,3 @@ def _print_help(parser: argparse.ArgumentParser, args: argparse.Namespace) -> in
     """``patchalign collect`` without a benchmark: say which exist."""
     parser.print_help()
     return 2
-
-
-def _write_text_atomic(path: str, text: str) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as handle:
-        handle.write(text)
-    os.replace(tmp, path)
