@@ -73,6 +73,16 @@ def make_batch(config: PolicyConfig, batch: int = 2, seed: int = 0, *, with_acti
     return out
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch thread for a module (tiny training steps: 2 threads were 2-5x slower on a
+    loaded 2-core machine), restored afterwards."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 @pytest.fixture
 def config() -> PolicyConfig:
     return tiny_config()

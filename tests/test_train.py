@@ -38,12 +38,8 @@ TINY = [
 ]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+# Tiny steps: one thread is faster than two on a shared machine (see conftest).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make_store(path: Path, episodes: int = 4, **kwargs):
