@@ -68,3 +68,32 @@ def test_block_with_fewer_queries_equals_the_first_rows_of_the_full_block():
     x2[:, 10] += torch.randn(48).double()  # (a constant shift would vanish in the LayerNorm)
     valid[:, 10] = True
     assert (block(x2, cond, rotary_x=rotary(pos), key_valid=valid, num_queries=3) - few).abs().max() > 1e-4
+
+
+def test_bf16_cpu_attention_path_matches_sdpa_including_rows_without_keys():
+    import math
+
+    import torch.nn.functional as F
+
+    from patchalign.policy.attention import attend
+
+    torch.manual_seed(0)
+    q, k = torch.randn(2, 3, 5, 6), torch.randn(2, 3, 7, 6)
+    v = torch.randn(2, 3, 7, 4)  # narrower values than queries/keys, as in the policy
+    mask = torch.rand(2, 1, 1, 7) > 0.4
+    mask[1] = False  # sample 1 has no valid key: zeros, as SDPA gives
+    leaves = [t.clone().requires_grad_(True) for t in (q, k, v)]
+    expected = F.scaled_dot_product_attention(*[F.pad(t, (0, 2)) if t is leaves[2] else t for t in leaves],
+                                              attn_mask=mask, scale=1 / math.sqrt(6))[..., :4]
+    expected.square().sum().backward()
+    low = [t.to(torch.bfloat16).requires_grad_(True) for t in (q, k, v)]
+    out = attend(*low, mask, scale=1 / math.sqrt(6))
+    out.float().square().sum().backward()
+    assert out.dtype == torch.bfloat16
+    assert torch.equal(out[1], torch.zeros_like(out[1]))
+    assert torch.allclose(out.float(), expected, atol=0.05, rtol=0.05)
+    for mine, ref in zip(low, leaves):
+        assert torch.isfinite(mine.grad).all()
+        assert torch.allclose(mine.grad.float(), ref.grad, atol=0.1, rtol=0.1)
+    # fp32 keeps SDPA (same numbers as calling it directly)
+    assert torch.allclose(attend(q, k, v, mask, scale=1 / math.sqrt(6)), expected.detach(), atol=1e-6)

@@ -135,6 +135,48 @@ def test_chunked_checkpointed_pointnet_equals_the_plain_one(with_mask):
         assert torch.allclose(a, b, atol=1e-5)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_member_max_gradient_equals_torch_max_without_ties(dtype):
+    from patchalign.encoders.regions import masked_max
+
+    torch.manual_seed(0)
+    x = torch.randn(2, 6, 7, 5).to(dtype)
+    weights = torch.randn(2, 6, 5).to(dtype)
+    grads = []
+    for reduce in (lambda t: masked_max(t, None, dim=-2), lambda t: t.max(dim=-2).values):
+        leaf = x.clone().requires_grad_(True)
+        out = reduce(leaf)
+        (out * weights).sum().backward()
+        grads.append((out.detach(), leaf.grad))
+    assert torch.equal(grads[0][0], grads[1][0])
+    assert torch.equal(grads[0][1], grads[1][1])
+
+
+def test_member_max_splits_the_gradient_of_ties_and_ignores_masked_members():
+    from patchalign.encoders.regions import masked_max
+
+    torch.manual_seed(1)
+    x = torch.randn(1, 3, 4, 2)
+    x[0, 0, 1] = x[0, 0, 3] = x[0, 0].amax(dim=0) + 1  # two maximal members in group 0
+    mask = torch.ones(1, 3, 4, dtype=torch.bool)
+    mask[0, 1, 2] = False  # the masked member of group 1 is the largest: must be ignored
+    x[0, 1, 2] = 100.0
+    mask[0, 2] = False  # group 2 has no valid member: zeros, no gradient
+    leaf = x.clone().requires_grad_(True)
+    out = masked_max(leaf, mask, dim=-2)
+    out.sum().backward()
+    ref = x.clone().requires_grad_(True)
+    expected = torch.where(mask.unsqueeze(-1), ref, torch.tensor(float("-inf"))).amax(dim=-2)
+    expected = torch.where(torch.isfinite(expected), expected, torch.zeros_like(expected))
+    expected.sum().backward()
+    assert torch.equal(out, expected)
+    assert torch.allclose(leaf.grad, ref.grad)
+    assert torch.allclose(leaf.grad[0, 0, 1], torch.full((2,), 0.5))  # split evenly, sums to 1
+    assert leaf.grad[0, 1, 2].abs().sum() == 0 and leaf.grad[0, 2].abs().sum() == 0
+    with pytest.raises(ValueError, match="member dim"):
+        masked_max(x, None, dim=-1)
+
+
 class _Holder(torch.nn.Module):
     """A TorchScript-able tree of tensors: the layout of OpenAI's ``RN50.pt`` archive."""
 

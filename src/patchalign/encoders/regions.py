@@ -25,16 +25,41 @@ from torch.utils.checkpoint import checkpoint
 from patchalign.geometry import farthest_point_sample, gather, k_nearest, random_valid_subset
 
 
+class _MemberMax(torch.autograd.Function):
+    """``x (..., M, D)`` -> ``(..., D)``: the max over members (dim -2), with autograd.
+
+    On CPU ``max(dim)`` computes indices in a slow generic kernel (4.4 vs 0.25 ms forward on
+    one (8, 128, 32, 128) training chunk here); ``amax``'s own backward takes four passes. This
+    runs ``amax`` forward and sends each column's gradient to its maximal member in one
+    comparison pass. Exact ties (duplicated points, all-masked groups) split the gradient
+    evenly, as ``amax`` does; ``count_nonzero`` detects them for a fraction of a pass.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        out = x.amax(dim=-2)
+        ctx.save_for_backward(x, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        x, out = ctx.saved_tensors
+        hit = x == out.unsqueeze(-2)
+        if torch.count_nonzero(hit) != out.numel():  # some column has several maximal members
+            grad = grad / hit.sum(dim=-2, dtype=grad.dtype)
+        return torch.where(hit, grad.unsqueeze(-2), 0)
+
+
 def masked_max(x: torch.Tensor, mask: torch.Tensor | None, dim: int) -> torch.Tensor:
     """Max over ``dim`` of ``x (..., M, D)`` ignoring members where ``mask (..., M)`` is False.
 
     A group with no valid member gets zeros (its token is masked downstream anyway).
     """
-    # With autograd: max(dim).values, whose backward is one scatter instead of amax's four
-    # passes over the (B, K, M, D) tensor (1.14-1.18x on the PointNet's forward + backward).
-    # Without: amax, whose forward skips the indices (~8x faster on (1, 1024, 32, 128) here).
+    if dim not in (-2, x.dim() - 2):
+        raise ValueError(f"masked_max reduces the member dim (-2) of (..., M, D), got dim={dim}")
+
     def reduce(t: torch.Tensor) -> torch.Tensor:
-        return t.max(dim=dim).values if t.requires_grad else t.amax(dim=dim)
+        return _MemberMax.apply(t) if t.requires_grad else t.amax(dim=-2)
 
     if mask is None:
         return reduce(x)

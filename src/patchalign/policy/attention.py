@@ -49,6 +49,38 @@ def apply_rotary(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch
     return (x.to(dtype) * cos + rotated.to(dtype) * sin).to(x.dtype)
 
 
+def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None, *, scale: float,
+           dropout: float = 0.0) -> torch.Tensor:
+    """Softmax attention ``(B, h, N, d_qk), (B, h, S, d_qk), (B, h, S, d_v) -> (B, h, N, d_v)``.
+
+    ``mask`` (broadcastable to ``(B, h, N, S)``, bool) marks usable keys; a query with none
+    gets zeros (as SDPA gives).
+    """
+    if q.device.type == "cpu" and q.dtype == torch.bfloat16:
+        # SDPA's fused CPU kernel is slow in bf16 at these widths (d = 18): forward + backward
+        # 1.5-4x slower than three plain ops on this CPU (BENCHMARKS.md); in fp32 it wins.
+        scores = (q * scale) @ k.transpose(-1, -2)
+        if mask is not None:
+            scores = scores.masked_fill(~mask, float("-inf"))
+        probs = scores.softmax(dim=-1)
+        if mask is not None:
+            probs = probs.nan_to_num(0.0)  # rows without a valid key: softmax of all -inf
+        if dropout:
+            probs = F.dropout(probs, dropout)
+        return probs.to(v.dtype) @ v
+    # SDPA's fused CPU kernel needs one head width for q, k and v; ours differ (q/k carry the
+    # rotary code). Zero-padding the narrower side changes no dot product and no output
+    # channel we keep, and is 1.4x faster per prediction than the unfused path (measured).
+    qk_dim, v_dim = q.shape[-1], v.shape[-1]
+    width = max(qk_dim, v_dim)
+    if qk_dim < width:
+        q, k = F.pad(q, (0, width - qk_dim)), F.pad(k, (0, width - qk_dim))
+    if v_dim < width:
+        v = F.pad(v, (0, width - v_dim))
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout, scale=scale)
+    return out[..., :v_dim]
+
+
 class Attention(nn.Module):
     """Multi-head attention (self or cross) on SDPA with optional 3D rotary q/k.
 
@@ -124,18 +156,8 @@ class Attention(nn.Module):
         if rotary_x is not None:
             q = apply_rotary(q, *rotary_x)
         mask = None if key_valid is None else key_valid[:, None, None, :]
-        # SDPA's fused CPU kernel needs one head width for q, k and v; ours differ (q/k carry the
-        # rotary code). Zero-padding the narrower side changes no dot product and no output
-        # channel we keep, and is 1.4x faster per prediction than the unfused path (measured).
-        width = max(self.qk_dim, self.v_dim)
-        if self.qk_dim < width:
-            q, k = F.pad(q, (0, width - self.qk_dim)), F.pad(k, (0, width - self.qk_dim))
-        if self.v_dim < width:
-            v = F.pad(v, (0, width - self.v_dim))
-        out = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0,
-            scale=1.0 / math.sqrt(self.qk_dim),
-        )[..., : self.v_dim]
+        dropout = self.dropout if self.training else 0.0
+        out = attend(q, k, v, mask, scale=1.0 / math.sqrt(self.qk_dim), dropout=dropout)
         return self.out(out.transpose(1, 2).flatten(-2))
 
 
