@@ -112,6 +112,57 @@ def test_backbone_in_channels_last_matches_the_plain_layout_forward():
         assert torch.allclose(feat, expected[level], atol=1e-4, rtol=1e-4), level
 
 
+def _rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.float() - b.float()).abs().max() / b.float().abs().max())
+
+
+def test_batchnorm_folded_backbone_equals_the_unfolded_one():
+    from patchalign.encoders.vision import FrozenCLIPResNet
+
+    clip = load_clip("random", seed=4)
+    backbone = FrozenCLIPResNet(clip.visual, ["layer2", "layer3", "layer4"])
+    x = torch.rand(2, 3, 64, 64)
+    expected = backbone(x)  # fp32: the unfolded modules
+    trunk = backbone.folded(torch.float32)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in trunk.modules())
+    folded = backbone._run(trunk["stem"], trunk["layers"], ((x - backbone.mean) / backbone.std))
+    for level in expected:
+        assert _rel_err(folded[level], expected[level]) < 1e-5, level
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        low = backbone(x)  # the folded bf16 copy
+    for level in expected:
+        assert low[level].dtype == torch.bfloat16
+        assert _rel_err(low[level], expected[level]) < 0.05, level
+    # The copies are not weights: parameters and the state dict are CLIP's own.
+    assert all("folded" not in key for key in backbone.state_dict())
+    assert sum(p.numel() for p in backbone.parameters()) == sum(
+        p.numel() for n, p in clip.visual.named_parameters() if n.startswith(("conv", "bn", "layer")))
+
+
+def test_folded_copy_follows_reloaded_weights():
+    from patchalign.encoders.vision import FrozenCLIPResNet
+
+    backbone = FrozenCLIPResNet(load_clip("random", seed=5).visual, ["layer2"])
+    x = torch.rand(1, 3, 64, 64)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        before = backbone(x)["layer2"]
+    state = backbone.state_dict()
+    state["stem.1.weight"] = -state["stem.1.weight"]  # the stem's first BatchNorm
+    backbone.load_state_dict(state)
+    expected = backbone(x)["layer2"]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        after = backbone(x)["layer2"]
+    assert _rel_err(after, expected) < 0.05
+    assert _rel_err(after, before) > 0.1  # a stale copy would still give the old features
+
+
+def test_batchnorm_without_a_conv_before_it_is_refused():
+    from patchalign.encoders.vision import fold_batchnorms
+
+    with pytest.raises(ValueError, match="does not follow a conv"):
+        fold_batchnorms(torch.nn.Sequential(torch.nn.ReLU(), torch.nn.BatchNorm2d(4)), torch.float32)
+
+
 @pytest.mark.parametrize("with_mask", [False, True])
 def test_chunked_checkpointed_pointnet_equals_the_plain_one(with_mask):
     from patchalign.encoders.regions import MiniPointNet

@@ -46,7 +46,7 @@ class _MemberMax(torch.autograd.Function):
         x, out = ctx.saved_tensors
         hit = x == out.unsqueeze(-2)
         if torch.count_nonzero(hit) != out.numel():  # some column has several maximal members
-            grad = grad / hit.sum(dim=-2, dtype=grad.dtype)
+            grad = grad / hit.to(grad.dtype).sum(dim=-2)  # (bf16 has ties in every chunk)
         return torch.where(hit, grad.unsqueeze(-2), 0)
 
 

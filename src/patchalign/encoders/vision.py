@@ -14,6 +14,8 @@ what the frozen-feature cache stores.
 
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -22,6 +24,40 @@ from patchalign.encoders.clip_weights import CLIP_MEAN, CLIP_STD
 
 # Channels and strides of open_clip's ModifiedResNet (RN50) outputs.
 RN50_LEVELS = {"layer2": (512, 8), "layer3": (1024, 16), "layer4": (2048, 32)}
+
+
+def fold_batchnorms(module: nn.Module, dtype: torch.dtype) -> nn.Module:
+    """A copy of ``module`` in ``dtype`` with every eval-mode BatchNorm folded into the conv before it.
+
+    In CLIP's ResNet every ``BatchNorm2d`` directly follows a ``Conv2d`` among its parent's
+    children (stem, bottleneck, downsample), and the forward pass applies them in that order;
+    a BatchNorm with no such conv is refused rather than silently kept. Folding is done in
+    float64, so the only rounding is the final cast to ``dtype``.
+    """
+    folded = copy.deepcopy(module)
+    for parent in folded.modules():
+        children = list(parent.named_children())
+        for (conv_name, conv), (bn_name, bn) in zip(children, children[1:]):
+            if not isinstance(bn, nn.BatchNorm2d):
+                continue
+            if not isinstance(conv, nn.Conv2d) or conv.out_channels != bn.num_features:
+                raise ValueError(f"BatchNorm {bn_name!r} does not follow a conv with {bn.num_features} outputs")
+            scale = bn.weight.double() / torch.sqrt(bn.running_var.double() + bn.eps)
+            fused = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                              conv.dilation, conv.groups, bias=True)
+            bias = conv.bias.double() if conv.bias is not None else torch.zeros_like(scale)
+            with torch.no_grad():
+                fused.weight.copy_(conv.weight.double() * scale.view(-1, 1, 1, 1))
+                fused.bias.copy_(bn.bias.double() + (bias - bn.running_mean.double()) * scale)
+            parent.register_module(conv_name, fused)
+            parent.register_module(bn_name, nn.Identity())
+    left = [name for name, m in folded.named_modules() if isinstance(m, nn.BatchNorm2d)]
+    if left:
+        raise ValueError(f"BatchNorms {left} could not be folded")
+    folded = folded.to(dtype).to(memory_format=torch.channels_last)
+    for param in folded.parameters():
+        param.requires_grad_(False)
+    return folded.eval()
 
 
 def levels_for_stride(stride: int) -> list[str]:
@@ -34,6 +70,12 @@ class FrozenCLIPResNet(nn.Module):
 
     Input ``(N, 3, H, W)`` float in [0, 1]; output a dict ``{level: (N, C_l, H/s_l, W/s_l)}``
     for the requested levels.
+
+    Under low-precision autocast (bf16/fp16) the forward runs a copy with the BatchNorms folded
+    into the convs, stored in that dtype (built on first use, dropped when the weights are
+    reloaded or moved): autocast would otherwise cast every frozen weight on every call, and
+    each BatchNorm is one more pass over the activations (bf16 prediction at batch 1: backbone
+    ~1.15x faster here, BENCHMARKS.md). The parameters and the state dict stay CLIP's.
     """
 
     def __init__(self, visual: nn.Module, levels: list[str]):
@@ -52,8 +94,28 @@ class FrozenCLIPResNet(nn.Module):
             param.requires_grad_(False)
         # channels_last sends the 1x1 convs to oneDNN instead of the slow native path on CPU:
         # RN50 alone 1.08x (fp32) / 1.2x (bf16) faster here, measured (BENCHMARKS.md).
+        # (dtype, device) -> folded copy; a plain dict, so not part of parameters or state dict.
+        self._folded: dict[tuple[torch.dtype, torch.device], nn.Module] = {}
+        self._register_load_state_dict_pre_hook(self._drop_folded)
         self.to(memory_format=torch.channels_last)
         super().train(False)
+
+    def _drop_folded(self, *args, **kwargs) -> None:
+        self._folded.clear()
+
+    def _apply(self, fn, *args, **kwargs):
+        # .to() / .cuda() / .half(): the folded copies describe the old tensors.
+        self._folded.clear()
+        return super()._apply(fn, *args, **kwargs)
+
+    def folded(self, dtype: torch.dtype) -> nn.Module:
+        """The stem and layers with BatchNorms folded, in ``dtype`` (cached)."""
+        device = self.mean.device
+        key = (dtype, device)
+        if key not in self._folded:
+            trunk = nn.ModuleDict({"stem": nn.Sequential(*self.stem), "layers": self.layers})
+            self._folded[key] = fold_batchnorms(trunk, dtype)
+        return self._folded[key]
 
     def train(self, mode: bool = True) -> "FrozenCLIPResNet":
         # Frozen means frozen: BatchNorm statistics must never update.
@@ -62,10 +124,19 @@ class FrozenCLIPResNet(nn.Module):
     @torch.no_grad()
     def forward(self, rgb: torch.Tensor) -> dict[str, torch.Tensor]:
         x = ((rgb - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
-        for module in self.stem:
+        device_type = x.device.type
+        low = torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else None
+        if low in (torch.bfloat16, torch.float16):
+            trunk = self.folded(low)
+            with torch.autocast(device_type, enabled=False):
+                return self._run(trunk["stem"], trunk["layers"], x.to(low))
+        return self._run(self.stem, self.layers, x)
+
+    def _run(self, stem: nn.Module, layers: nn.ModuleDict, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        for module in stem:
             x = module(x)
         out = {}
-        for name, layer in self.layers.items():
+        for name, layer in layers.items():
             x = layer(x)
             if name in self.levels:
                 out[name] = x.contiguous()  # callers (cache, pyramid) get the ordinary layout

@@ -63,7 +63,7 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor
         if mask is not None:
             scores = scores.masked_fill(~mask, float("-inf"))
         probs = scores.softmax(dim=-1)
-        if mask is not None:
+        if mask is not None and not bool(mask.any(dim=-1).all()):
             probs = probs.nan_to_num(0.0)  # rows without a valid key: softmax of all -inf
         if dropout:
             probs = F.dropout(probs, dropout)
