@@ -16,7 +16,11 @@ to the second one's module instances only; no policy file is edited); with ``--w
 also the peak RSS of a training step at ``--memory-batches``, current vs proposed, each in a
 fresh subprocess.
 
-- ``compile``: ``torch.compile`` of the denoising step (the expert's ``denoise``).
+- ``compile``: ``torch.compile`` of the denoising step (``PatchAlignPolicy.compile_expert``,
+  the second session's measurement).
+- ``compile-expert``: the same plus the expert's observation encoding (``encode_context``):
+  ``PatchAlignPolicy.compile_expert()``, what ``patchalign eval --compile`` and
+  ``patchalign bench --compile`` use.
 - ``compile-pointnet``: ``torch.compile`` of the region PointNet (forward and backward).
 
 Experiments that paid were moved into the policy and removed from here; their result files
@@ -35,14 +39,17 @@ from typing import Any
 
 from patchalign.bench import add_arguments, run_bench
 
-EXPERIMENTS = ("compile", "compile-pointnet")
+EXPERIMENTS = ("compile", "compile-expert", "compile-pointnet")
 
 
 def apply_compile(policy) -> int:
-    import torch
-
-    policy.expert.denoise = torch.compile(policy.expert.denoise, dynamic=False)
+    policy.compile_expert(("denoise",))
     return 1
+
+
+def apply_compile_expert(policy) -> int:
+    policy.compile_expert()  # what `patchalign eval --compile` and TrainConfig.compile compile
+    return 2
 
 
 def apply_compile_pointnet(policy) -> int:
@@ -54,14 +61,12 @@ def apply_compile_pointnet(policy) -> int:
     return 1
 
 
-APPLY = {"compile": apply_compile, "compile-pointnet": apply_compile_pointnet}
+APPLY = {"compile": apply_compile, "compile-expert": apply_compile_expert, "compile-pointnet": apply_compile_pointnet}
 
 
 def memory_experiment_child(argv: list[str]) -> int:
     """Subprocess body: peak memory of one training step with or without the change."""
     import json
-
-    import torch
 
     from patchalign import bench
     from patchalign.policy.modeling import PatchAlignPolicy
@@ -151,7 +156,7 @@ def run_experiment(args: argparse.Namespace) -> int:
         for policy in (current, proposed):
             policy.eval()
         fns, params = {}, {}
-        for sampler, steps in (("ddpm", full), ("ddim", min(10, full - 1))):
+        for sampler, steps in (("ddpm", full), ("ddim", min(10, full - 1)), ("ddim", min(5, full - 1))):
             for precision in args.precisions:
                 for label, policy in (("current", current), ("proposed", proposed)):
                     name = f"predict b1 {sampler}-{steps} {precision} {label}"

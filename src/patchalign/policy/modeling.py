@@ -46,6 +46,9 @@ FORMAT = "patchalign-policy"
 FORMAT_VERSION = 1
 # Frozen sub-modules: never trained, saved only by reference unless asked (or random + asked).
 FROZEN_PREFIXES = ("vision.backbone.", "language.")
+# The action expert's methods the policy calls (it never calls expert.__call__, so
+# nn.Module.compile would compile nothing it runs).
+COMPILABLE_PARTS = ("denoise", "encode_context")
 
 
 def pose_to_features(poses: torch.Tensor) -> torch.Tensor:
@@ -77,6 +80,27 @@ class PatchAlignPolicy(nn.Module):
         self.diffusion = TrajectoryDiffusion(config)
         self.register_buffer("workspace_lower", torch.tensor(config.workspace_lower), persistent=False)
         self.register_buffer("workspace_upper", torch.tensor(config.workspace_upper), persistent=False)
+        self.compiled_parts: tuple[str, ...] = ()
+
+    def compile_expert(self, parts: tuple[str, ...] = COMPILABLE_PARTS, **options: Any) -> "PatchAlignPolicy":
+        """``torch.compile`` parts of the action expert in place; returns the policy.
+
+        ``"denoise"`` is one sampler step, bound by per-op overhead; ``"encode_context"`` the
+        expert's once-per-prediction observation layers. Both compiled, bf16 prediction at
+        batch 1 on this CPU: DDIM-5 1.18x, DDPM-100 1.36x (BENCHMARKS.md). Compilation happens
+        on the first call per input shape (~30 s here) and needs a C++ compiler on CPU.
+        ``options`` go to ``torch.compile`` (default ``dynamic=False``: a policy sees one batch
+        shape). Weights, results and checkpoints are unchanged.
+        """
+        unknown = [p for p in parts if p not in COMPILABLE_PARTS]
+        if unknown:
+            raise ValueError(f"cannot compile {unknown}; choose from {COMPILABLE_PARTS}")
+        options = {"dynamic": False, **options}
+        for name in parts:
+            if name not in self.compiled_parts:
+                setattr(self.expert, name, torch.compile(getattr(self.expert, name), **options))
+                self.compiled_parts += (name,)
+        return self
 
     # --- coordinates --------------------------------------------------------------------
     def normalize_xyz(self, xyz: torch.Tensor) -> torch.Tensor:

@@ -203,9 +203,8 @@ class Trainer:
         self.policy = PatchAlignPolicy(cfg.model).to(self.device)
         _memoize_frozen_fingerprint(self.policy)
         if cfg.compile:
-            # The policy calls these two methods, never expert.__call__, so compile them.
-            self.policy.expert.denoise = torch.compile(self.policy.expert.denoise)
-            self.policy.expert.encode_context = torch.compile(self.policy.expert.encode_context)
+            # dynamic=None: the last batch of an epoch may be smaller; let dynamo decide.
+            self.policy.compile_expert(("denoise", "encode_context"), dynamic=None)
         self.model: torch.nn.Module = self.policy
         if self.world_size > 1:
             # Every buffer is a frozen constant (CLIP BatchNorm statistics, workspace bounds), equal
