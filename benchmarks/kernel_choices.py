@@ -12,7 +12,7 @@ of interleaved repeats), so the reasons in the code stay checkable:
   weight cast per call, BatchNorms as separate passes) vs the policy's BatchNorm-folded bf16
   copy, at batch 1 and 8, 256².
 
-    .venv/bin/python benchmarks/kernels.py --threads 2 --out benchmarks/results/kernels.json
+    .venv/bin/python benchmarks/kernel_choices.py --threads 2 --out benchmarks/results/kernels.json
 """
 
 from __future__ import annotations
@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--what", default="attention,member-max,backbone")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=9)
-    parser.add_argument("--out", default="benchmarks/results/kernels.json")
+    parser.add_argument("--out", default="benchmarks/results/kernel_choices.json")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     what = [w for w in args.what.split(",") if w]
@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     write_json_atomic(Path(args.out), {"rows": rows, "threads": args.threads, "repeats": args.repeats,
                                        "table": table, "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
-                                       "command": " ".join(["benchmarks/kernels.py", *(argv or sys.argv[1:])])})
+                                       "command": " ".join(["benchmarks/kernel_choices.py", *(argv or sys.argv[1:])])})
     print(f"\nwrote {args.out}")
     return 0
 
