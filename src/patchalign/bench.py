@@ -325,12 +325,14 @@ def bench_predict(policy: "PatchAlignPolicy", config: "PolicyConfig", *, steps: 
     rows += _group("predict", fns, params, repeats, warmup)
 
     # What encoding the scene once saves: the same chain re-encoding it at every step.
-    fns = {f"predict b1 ddpm-{full} fp32": lambda: _predict(policy, one, "ddpm", full, "fp32"),
-           f"predict b1 ddpm-{full} fp32 recompute": lambda: _predict(policy, one, "ddpm", full, "fp32", reuse=False)}
-    params = {n: dict(batch=1, sampler="ddpm", steps=full, precision="fp32", reuse_context="recompute" not in n)
-              for n in fns}
-    # No warm-up: the predict group above has just run this code.
-    rows += _group("reuse", fns, params, max(1, recompute_repeats), 0)
+    if recompute_repeats > 0:
+        fns = {f"predict b1 ddpm-{full} fp32": lambda: _predict(policy, one, "ddpm", full, "fp32"),
+               f"predict b1 ddpm-{full} fp32 recompute": lambda: _predict(policy, one, "ddpm", full, "fp32",
+                                                                         reuse=False)}
+        params = {n: dict(batch=1, sampler="ddpm", steps=full, precision="fp32", reuse_context="recompute" not in n)
+                  for n in fns}
+        # No warm-up: the predict group above has just run this code.
+        rows += _group("reuse", fns, params, recompute_repeats, 0)
 
     # The two parts of a prediction: the observation encoding and one denoising step.
     with torch.no_grad():
@@ -956,7 +958,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=_int_list, default=[50, 25, 10, 5], help="DDIM step counts")
     parser.add_argument("--predict-batch", type=int, default=8, help="batch of the batched-prediction rows (1: none)")
     parser.add_argument("--recompute-repeats", type=int, default=3,
-                        help="runs of the reuse_context=False chain (slow: it re-encodes at every step)")
+                        help="runs of the reuse_context=False chain (slow: it re-encodes at every step; 0: skip)")
     parser.add_argument("--point-batches", type=_int_list, default=[1, 8])
     parser.add_argument("--memory-batches", type=_int_list, default=[16, 160])
     parser.add_argument("--force-memory", action="store_true",
