@@ -90,7 +90,8 @@ class PatchAlignPolicy(nn.Module):
         batch 1 on this CPU: DDIM-5 1.18x, DDPM-100 1.36x (BENCHMARKS.md). Compilation happens
         on the first call per input shape (~30 s here) and needs a C++ compiler on CPU.
         ``options`` go to ``torch.compile`` (default ``dynamic=False``: a policy sees one batch
-        shape). Weights, results and checkpoints are unchanged.
+        shape); on CUDA, ``mode="reduce-overhead"`` adds CUDA graphs (not measured here: no GPU).
+        Weights, results and checkpoints are unchanged.
         """
         unknown = [p for p in parts if p not in COMPILABLE_PARTS]
         if unknown:
