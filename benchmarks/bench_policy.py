@@ -16,10 +16,10 @@ to the second one's module instances only; no policy file is edited); with ``--w
 also the peak RSS of a training step at ``--memory-batches``, current vs proposed, each in a
 fresh subprocess.
 
-- ``compile``: ``torch.compile`` of the denoising step (``PatchAlignPolicy.compile_expert``,
-  the second session's measurement).
-- ``compile-expert``: the same plus the expert's observation encoding (``encode_context``):
-  ``PatchAlignPolicy.compile_expert()``, what ``patchalign eval --compile`` and
+- ``compile``: ``torch.compile`` of the denoising step (``compile_parts(("denoise",))``).
+- ``compile-expert``: the same plus the expert's observation encoding (``encode_context``).
+- ``compile-policy``: the same plus the frozen backbone with inductor's freezing:
+  ``PatchAlignPolicy.compile_parts()``, what ``patchalign eval --compile`` and
   ``patchalign bench --compile`` use.
 - ``compile-pointnet``: ``torch.compile`` of the region PointNet (forward and backward).
 
@@ -39,17 +39,22 @@ from typing import Any
 
 from patchalign.bench import add_arguments, run_bench
 
-EXPERIMENTS = ("compile", "compile-expert", "compile-pointnet")
+EXPERIMENTS = ("compile", "compile-expert", "compile-policy", "compile-pointnet")
 
 
 def apply_compile(policy) -> int:
-    policy.compile_expert(("denoise",))
+    policy.compile_parts(("denoise",))
     return 1
 
 
 def apply_compile_expert(policy) -> int:
-    policy.compile_expert()  # what `patchalign eval --compile` and TrainConfig.compile compile
+    policy.compile_parts(("denoise", "encode_context"))  # what TrainConfig.compile compiles
     return 2
+
+
+def apply_compile_policy(policy) -> int:
+    policy.compile_parts()  # what `patchalign eval --compile` compiles
+    return 3
 
 
 def apply_compile_pointnet(policy) -> int:
@@ -61,7 +66,8 @@ def apply_compile_pointnet(policy) -> int:
     return 1
 
 
-APPLY = {"compile": apply_compile, "compile-expert": apply_compile_expert, "compile-pointnet": apply_compile_pointnet}
+APPLY = {"compile": apply_compile, "compile-expert": apply_compile_expert, "compile-policy": apply_compile_policy,
+         "compile-pointnet": apply_compile_pointnet}
 
 
 def memory_experiment_child(argv: list[str]) -> int:

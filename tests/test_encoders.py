@@ -156,6 +156,26 @@ def test_folded_copy_follows_reloaded_weights():
     assert _rel_err(after, before) > 0.1  # a stale copy would still give the old features
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(__import__("shutil").which("g++") is None, reason="torch.compile on CPU needs a C++ compiler")
+def test_compiled_backbone_matches_eager_and_recompiles_after_a_reload():
+    from patchalign.encoders.vision import FrozenCLIPResNet
+
+    eager = FrozenCLIPResNet(load_clip("random", seed=6).visual, ["layer2"])
+    compiled = FrozenCLIPResNet(load_clip("random", seed=6).visual, ["layer2"])
+    compiled.compile_trunk()
+    x = torch.rand(1, 3, 64, 64)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert _rel_err(compiled(x)["layer2"], eager(x)["layer2"]) < 0.02
+    state = eager.state_dict()
+    state["stem.1.weight"] = -state["stem.1.weight"]
+    for backbone in (eager, compiled):
+        backbone.load_state_dict(state)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        # The weights were constants of the compiled graph: a stale graph would miss the reload.
+        assert _rel_err(compiled(x)["layer2"], eager(x)["layer2"]) < 0.02
+
+
 def test_batchnorm_without_a_conv_before_it_is_refused():
     from patchalign.encoders.vision import fold_batchnorms
 

@@ -228,22 +228,22 @@ def test_ddim_eta_reaches_the_scheduler(monkeypatch):
         PolicyConfig(ddim_eta=1.5)
 
 
-def test_compile_expert_refuses_unknown_parts(small_policy):
+def test_compile_parts_refuses_unknown_parts(small_policy):
     with pytest.raises(ValueError, match="cannot compile"):
-        small_policy.compile_expert(("forward",))
+        small_policy.compile_parts(("forward",))
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(__import__("shutil").which("g++") is None, reason="torch.compile on CPU needs a C++ compiler")
-def test_compiled_expert_predicts_what_the_eager_one_does():
+def test_compiled_policy_predicts_what_the_eager_one_does():
     cfg = tiny_config(horizon=2)
     torch.manual_seed(0)
     eager = PatchAlignPolicy(cfg).eval()
     compiled = PatchAlignPolicy(cfg).eval()
     compiled.load_state_dict(eager.state_dict())
-    assert compiled.compile_expert(("denoise",)) is compiled and compiled.compiled_parts == ("denoise",)
-    compiled.compile_expert()  # idempotent: a compiled part is not wrapped twice
-    assert compiled.compiled_parts == ("denoise", "encode_context")
+    assert compiled.compile_parts(("denoise",)) is compiled and compiled.compiled_parts == ("denoise",)
+    compiled.compile_parts()  # idempotent: a compiled part is not wrapped twice
+    assert compiled.compiled_parts == ("denoise", "backbone", "encode_context")
     batch = make_batch(cfg, 2, with_action=False)
     expected = eager.predict_action(batch, generator=torch.Generator().manual_seed(3))
     got = compiled.predict_action(batch, generator=torch.Generator().manual_seed(3))

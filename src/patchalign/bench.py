@@ -858,7 +858,7 @@ def run_benchmarks(config: "PolicyConfig", *, what: list[str], repeats: int = 5,
                    point_batches: list[int] = (1, 8), memory_batches: list[int] = (16, 160),
                    profile_batch: int = 8, profile_steps: int = 10, threads: int = 2,
                    out_dir: Path | None = None, config_name: str = "custom", force_memory: bool = False,
-                   policy: "PatchAlignPolicy | None" = None, compile_expert: bool = False) -> dict[str, Any]:
+                   policy: "PatchAlignPolicy | None" = None, compile_policy: bool = False) -> dict[str, Any]:
     """Run the selected benchmarks and return the JSON payload (see the module docstring)."""
     import torch
 
@@ -875,7 +875,7 @@ def run_benchmarks(config: "PolicyConfig", *, what: list[str], repeats: int = 5,
             "cpu_count": os.cpu_count(), "python": platform.python_version(), "what": list(what),
             "repeats": repeats, "warmup": warmup, "load_start": load_average(),
             "started": time.strftime("%Y-%m-%d %H:%M:%S"), "command": " ".join(sys.argv),
-            "source": source_state(), "compile_expert": compile_expert,
+            "source": source_state(), "compile_policy": compile_policy,
         },
         "timings": [],
     }
@@ -889,10 +889,10 @@ def run_benchmarks(config: "PolicyConfig", *, what: list[str], repeats: int = 5,
         payload["timings"] += [asdict(t) for t in bench_train(policy, config, batches=list(train_batches),
                                                                precisions=list(precisions), repeats=repeats, warmup=warmup)]
     if "predict" in what:
-        if compile_expert:
+        if compile_policy:
             # Compiled after the training rows (which run the eager expert); the warm-up runs
             # of each prediction row absorb the compilation (once per input shape).
-            policy.compile_expert()
+            policy.compile_parts()
         payload["timings"] += [asdict(t) for t in bench_predict(
             policy, config, steps=list(steps), precisions=list(precisions), repeats=repeats, warmup=warmup,
             batched=predict_batch, recompute_repeats=recompute_repeats, batched_steps=profile_steps)]
@@ -934,7 +934,7 @@ def run_bench(args: argparse.Namespace) -> int:
         recompute_repeats=args.recompute_repeats, point_batches=args.point_batches,
         memory_batches=args.memory_batches, profile_batch=args.profile_batch, profile_steps=args.profile_steps,
         threads=args.threads, out_dir=out.parent, config_name=name, force_memory=args.force_memory,
-        compile_expert=args.compile,
+        compile_policy=args.compile,
     )
     print()
     print(format_table(payload))
@@ -964,7 +964,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force-memory", action="store_true",
                         help="run every memory batch even if it is predicted not to fit in available memory")
     parser.add_argument("--compile", action="store_true",
-                        help="torch.compile the action expert before the prediction rows (PatchAlignPolicy.compile_expert)")
+                        help="torch.compile the policy (backbone, expert) before the prediction rows (PatchAlignPolicy.compile_parts)")
     parser.add_argument("--profile-batch", type=int, default=8)
     parser.add_argument("--profile-steps", type=int, default=10, help="DDIM steps of the profiled/batched prediction")
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON results (profile tables go beside it)")

@@ -15,6 +15,7 @@ what the frozen-feature cache stores.
 from __future__ import annotations
 
 import copy
+import functools
 
 import torch
 import torch.nn.functional as F
@@ -96,17 +97,31 @@ class FrozenCLIPResNet(nn.Module):
         # RN50 alone 1.08x (fp32) / 1.2x (bf16) faster here, measured (BENCHMARKS.md).
         # (dtype, device) -> folded copy; a plain dict, so not part of parameters or state dict.
         self._folded: dict[tuple[torch.dtype, torch.device], nn.Module] = {}
+        # None = eager; else (dtype or None, device) -> compiled trunk (see compile_trunk).
+        self._compiled: dict[tuple[torch.dtype | None, torch.device], object] | None = None
+        self._compile_options: dict = {}
         self._register_load_state_dict_pre_hook(self._drop_folded)
         self.to(memory_format=torch.channels_last)
         super().train(False)
 
     def _drop_folded(self, *args, **kwargs) -> None:
         self._folded.clear()
+        if self._compiled is not None:
+            self._compiled.clear()  # compiled with the old weights as constants
 
     def _apply(self, fn, *args, **kwargs):
         # .to() / .cuda() / .half(): the folded copies describe the old tensors.
-        self._folded.clear()
+        self._drop_folded()
         return super()._apply(fn, *args, **kwargs)
+
+    def compile_trunk(self, **options) -> None:
+        """``torch.compile`` the forward pass with inductor's *freezing*: the frozen weights
+        become constants, so convolutions get prepacked weights and fused epilogues (bf16 at
+        batch 1 here: 49 -> 37 ms, BENCHMARKS.md). Valid because nothing here trains; a reload
+        or ``.to()`` recompiles. Compiles on the first call per dtype, device and shape.
+        """
+        self._compile_options = {"dynamic": False, **options}
+        self._compiled = {}
 
     def folded(self, dtype: torch.dtype) -> nn.Module:
         """The stem and layers with BatchNorms folded, in ``dtype`` (cached)."""
@@ -129,8 +144,22 @@ class FrozenCLIPResNet(nn.Module):
         if low in (torch.bfloat16, torch.float16):
             trunk = self.folded(low)
             with torch.autocast(device_type, enabled=False):
-                return self._run(trunk["stem"], trunk["layers"], x.to(low))
-        return self._run(self.stem, self.layers, x)
+                return self._call(low, trunk["stem"], trunk["layers"], x.to(low))
+        return self._call(None, self.stem, self.layers, x)
+
+    def _call(self, low: torch.dtype | None, stem: nn.Module, layers: nn.ModuleDict,
+              x: torch.Tensor) -> dict[str, torch.Tensor]:
+        if self._compiled is None:
+            return self._run(stem, layers, x)
+        key = (low, x.device)
+        if key not in self._compiled:
+            self._compiled[key] = torch.compile(functools.partial(self._run, stem, layers), **self._compile_options)
+        import torch._inductor.config as inductor_config
+
+        # Freezing is read when a graph compiles (the first call per shape); it only applies
+        # to graphs compiled without autograd, which this forward always is.
+        with inductor_config.patch(freezing=True):
+            return self._compiled[key](x)
 
     def _run(self, stem: nn.Module, layers: nn.ModuleDict, x: torch.Tensor) -> dict[str, torch.Tensor]:
         for module in stem:

@@ -29,10 +29,10 @@ class CheckpointPredictor:
 
     def __init__(self, checkpoint: str, *, device: str = "cpu", sampler: str | None = None,
                  num_inference_steps: int | None = None, precision: str = "fp32", seed: int = 0,
-                 compile_expert: bool = False):
+                 compile_policy: bool = False):
         self.checkpoint = str(checkpoint)
         self.device = device
-        self.compile_expert = compile_expert
+        self.compile_policy = compile_policy
         self.overrides = {k: v for k, v in (("sampler", sampler), ("num_inference_steps", num_inference_steps))
                           if v is not None}
         self.precision = precision
@@ -47,12 +47,12 @@ class CheckpointPredictor:
 
             self._policy = PatchAlignPolicy.from_pretrained(self.checkpoint, map_location=self.device,
                                                             **self.overrides).eval()
-            if self.compile_expert:
+            if self.compile_policy:
                 # Inductor's modules load now, with the policy, before any simulator's EGL
                 # context exists (see _loaded); the compilation itself runs on the first call.
                 import torch._inductor.compile_fx  # noqa: F401
 
-                self._policy.compile_expert()
+                self._policy.compile_parts()
             import torch
 
             self._generator = torch.Generator(device=self.device).manual_seed(self.seed)
@@ -107,7 +107,7 @@ def evaluate_metaworld(checkpoint: Path, *, tasks: list[str], episodes: int, see
                        replan_every: int | None, workers: int, videos: int, video_dir: Path | None,
                        video_format: str, device: str, precision: str, sampler: str | None,
                        num_inference_steps: int | None, progress: bool = True,
-                       max_steps: int | None = None, compile_expert: bool = False) -> dict[str, Any]:
+                       max_steps: int | None = None, compile_policy: bool = False) -> dict[str, Any]:
     """Success of a checkpoint on Meta-World tasks; results in the report format."""
     import patchalign.policy.modeling  # noqa: F401 - before any EGL context (see _loaded)
     from patchalign.envs.metaworld.rollout import EnvConfig, evaluate_task
@@ -131,7 +131,7 @@ def evaluate_metaworld(checkpoint: Path, *, tasks: list[str], episodes: int, see
         for seed in seeds:
             factory = CheckpointPredictor(str(checkpoint), device=device, precision=precision, sampler=sampler,
                                           num_inference_steps=num_inference_steps, seed=seed,
-                                          compile_expert=compile_expert)
+                                          compile_policy=compile_policy)
             out = evaluate_task(
                 functools.partial(_loaded, factory), task, episodes=episodes, seed=seed,
                 nhist=int(model["num_history"]), horizon=horizon, replan_every=replan, workers=workers,
@@ -162,7 +162,7 @@ def run_eval(args: argparse.Namespace) -> int:
             workers=args.workers, videos=args.videos, video_dir=out / "videos" if args.videos else None,
             video_format=args.video_format, device=args.device, precision=args.precision,
             sampler=args.sampler, num_inference_steps=args.num_inference_steps, max_steps=args.max_steps,
-            compile_expert=args.compile,
+            compile_policy=args.compile,
         )
     elif args.benchmark == "rlbench":
         from patchalign.eval.rlbench import RLBenchEvalConfig, evaluate_rlbench
@@ -173,7 +173,7 @@ def run_eval(args: argparse.Namespace) -> int:
                                    image_size=(int(model["image_size"]),) * 2)
         predictor = CheckpointPredictor(str(folder), device=args.device, precision=args.precision,
                                         sampler=args.sampler, num_inference_steps=args.num_inference_steps,
-                                        compile_expert=args.compile)
+                                        compile_policy=args.compile)
         results = evaluate_rlbench(predictor, config, seeds=seeds, checkpoint=str(folder))
     else:
         from patchalign.eval.calvin import CalvinEvalConfig, evaluate_calvin
@@ -192,7 +192,7 @@ def run_eval(args: argparse.Namespace) -> int:
                                   instructions=instructions, dataset_dir=args.dataset_dir)
         predictor = CheckpointPredictor(str(folder), device=args.device, precision=args.precision,
                                         sampler=args.sampler, num_inference_steps=args.num_inference_steps,
-                                        compile_expert=args.compile)
+                                        compile_policy=args.compile)
         results = evaluate_calvin(predictor, config, seeds=seeds, checkpoint=str(folder))
     paths = write_report(results, out, title=f"{args.benchmark}: {folder.name}")
     print((out / "results.md").read_text())
@@ -220,7 +220,7 @@ def register(subparsers) -> None:
     p.add_argument("--sampler", choices=("ddpm", "ddim", "dpmsolver"))
     p.add_argument("--num-inference-steps", type=int)
     p.add_argument("--compile", action="store_true",
-                   help="torch.compile the action expert (the first prediction compiles: ~30 s on CPU)")
+                   help="torch.compile the policy (backbone and expert; the first prediction compiles: ~1 min on CPU)")
     p.add_argument("--dataset-dir", help="CALVIN: the data set split (its .hydra config builds the env)")
     p.set_defaults(func=run_eval)
 

@@ -46,9 +46,10 @@ FORMAT = "patchalign-policy"
 FORMAT_VERSION = 1
 # Frozen sub-modules: never trained, saved only by reference unless asked (or random + asked).
 FROZEN_PREFIXES = ("vision.backbone.", "language.")
-# The action expert's methods the policy calls (it never calls expert.__call__, so
-# nn.Module.compile would compile nothing it runs).
-COMPILABLE_PARTS = ("denoise", "encode_context")
+# What compile_parts can compile: the frozen backbone's forward, and the action expert's
+# methods the policy calls (it never calls expert.__call__, so nn.Module.compile would compile
+# nothing it runs).
+COMPILABLE_PARTS = ("backbone", "encode_context", "denoise")
 
 
 def pose_to_features(poses: torch.Tensor) -> torch.Tensor:
@@ -82,25 +83,30 @@ class PatchAlignPolicy(nn.Module):
         self.register_buffer("workspace_upper", torch.tensor(config.workspace_upper), persistent=False)
         self.compiled_parts: tuple[str, ...] = ()
 
-    def compile_expert(self, parts: tuple[str, ...] = COMPILABLE_PARTS, **options: Any) -> "PatchAlignPolicy":
-        """``torch.compile`` parts of the action expert in place; returns the policy.
+    def compile_parts(self, parts: tuple[str, ...] = COMPILABLE_PARTS, **options: Any) -> "PatchAlignPolicy":
+        """``torch.compile`` parts of the policy in place; returns the policy.
 
-        ``"denoise"`` is one sampler step, bound by per-op overhead; ``"encode_context"`` the
-        expert's once-per-prediction observation layers. Both compiled, bf16 prediction at
-        batch 1 on this CPU: DDIM-5 1.18x, DDPM-100 1.36x (BENCHMARKS.md). Compilation happens
-        on the first call per input shape (~30 s here) and needs a C++ compiler on CPU.
-        ``options`` go to ``torch.compile`` (default ``dynamic=False``: a policy sees one batch
-        shape); on CUDA, ``mode="reduce-overhead"`` adds CUDA graphs (not measured here: no GPU).
-        Weights, results and checkpoints are unchanged.
+        ``"backbone"``: the frozen RN50, with inductor's freezing (its weights become constants);
+        ``"encode_context"``: the expert's once-per-prediction observation layers; ``"denoise"``:
+        one sampler step, bound by per-op overhead. All three, bf16 prediction at batch 1 on
+        this CPU: see BENCHMARKS.md ("Compiled policy"). Compilation happens on the first call
+        per input shape (tens of seconds here) and needs a C++ compiler on CPU. ``options`` go
+        to ``torch.compile`` (default ``dynamic=False``: a policy sees one batch shape); on
+        CUDA, ``mode="reduce-overhead"`` adds CUDA graphs (not measured here: no GPU). Weights,
+        results and checkpoints are unchanged.
         """
         unknown = [p for p in parts if p not in COMPILABLE_PARTS]
         if unknown:
             raise ValueError(f"cannot compile {unknown}; choose from {COMPILABLE_PARTS}")
         options = {"dynamic": False, **options}
         for name in parts:
-            if name not in self.compiled_parts:
+            if name in self.compiled_parts:
+                continue
+            if name == "backbone":
+                self.vision.backbone.compile_trunk(**options)
+            else:
                 setattr(self.expert, name, torch.compile(getattr(self.expert, name), **options))
-                self.compiled_parts += (name,)
+            self.compiled_parts += (name,)
         return self
 
     # --- coordinates --------------------------------------------------------------------

@@ -204,7 +204,7 @@ class Trainer:
         _memoize_frozen_fingerprint(self.policy)
         if cfg.compile:
             # dynamic=None: the last batch of an epoch may be smaller; let dynamo decide.
-            self.policy.compile_expert(("denoise", "encode_context"), dynamic=None)
+            self.policy.compile_parts(("denoise", "encode_context"), dynamic=None)
         self.model: torch.nn.Module = self.policy
         if self.world_size > 1:
             # Every buffer is a frozen constant (CLIP BatchNorm statistics, workspace bounds), equal
