@@ -527,8 +527,11 @@ def gather(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"idx is on {idx.device} but points are on {points.device}")
     batch, n, channels = points.shape
     flat = idx.reshape(batch, -1).to(torch.int64)
-    if flat.numel() > 0:
-        low, high = int(flat.min()), int(flat.max())
+    # One reduction and one host sync. Inside torch.compile the check is left to torch.gather
+    # itself (it raises on out-of-range indices too, less readably): a host sync there would
+    # split the graph.
+    if flat.numel() > 0 and not torch.compiler.is_compiling():
+        low, high = torch.stack(torch.aminmax(flat)).tolist()
         if low < 0 or high >= n:
             raise ValueError(f"idx out of range for N = {n}: min {low}, max {high}")
     picked = torch.gather(points, 1, flat.unsqueeze(-1).expand(batch, flat.shape[1], channels))

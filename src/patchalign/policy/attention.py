@@ -63,8 +63,11 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor
         if mask is not None:
             scores = scores.masked_fill(~mask, float("-inf"))
         probs = scores.softmax(dim=-1)
-        if mask is not None and not bool(mask.any(dim=-1).all()):
-            probs = probs.nan_to_num(0.0)  # rows without a valid key: softmax of all -inf
+        # Rows without a valid key are softmax of all -inf (NaN). Eager code checks first (the
+        # check is cheaper than the pass); compiled code always fixes them (fused, and a
+        # data-dependent branch would split the graph).
+        if mask is not None and (torch.compiler.is_compiling() or not bool(mask.any(dim=-1).all())):
+            probs = probs.nan_to_num(0.0)
         if dropout:
             probs = F.dropout(probs, dropout)
         return probs.to(v.dtype) @ v
