@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -29,6 +28,7 @@ import torch.nn.functional as F
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from patchalign.atomic import write_json_atomic
+from patchalign.bench import time_interleaved
 from patchalign.encoders.regions import masked_max
 from patchalign.policy.attention import attend
 
@@ -39,15 +39,8 @@ DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
 def interleaved(fns: dict, repeats: int) -> dict[str, float]:
-    for fn in fns.values():
-        fn()
-    times = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            start = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(t) * 1e3 for name, t in times.items()}
+    """Median ms of each function, run round-robin after one warm-up run each."""
+    return {name: s["median"] * 1e3 for name, s in time_interleaved(fns, repeats, warmup=1).items()}
 
 
 def attention_rows(repeats: int) -> list[dict]:

@@ -18,7 +18,6 @@ activation-checkpointing recomputation is (it is real work).
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -27,7 +26,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from patchalign.atomic import write_json_atomic
-from patchalign.bench import bench_config, load_average, make_optimizer, synthetic_batch, train_step
+from patchalign.bench import bench_config, load_average, make_optimizer, synthetic_batch, time_interleaved, train_step
 
 # Sub-modules reported separately (FlopCounterMode names modules by class path).
 PARTS = {
@@ -38,14 +37,7 @@ PARTS = {
 
 
 def _median_time(fn, repeats: int) -> float:
-    fn()
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return time_interleaved({"fn": fn}, repeats, warmup=2)["fn"]["median"]
 
 
 def machine_peak(repeats: int) -> dict[str, dict[str, float]]:

@@ -93,21 +93,21 @@ class FrozenCLIPResNet(nn.Module):
         self.register_buffer("std", torch.tensor(CLIP_STD).view(1, 3, 1, 1), persistent=False)
         for param in self.parameters():
             param.requires_grad_(False)
+        # Derived copies (plain dicts: not parameters, not in the state dict), dropped whenever
+        # the weights change: (dtype, device) -> folded trunk, (dtype or None, device) -> compiled
+        # trunk. torch.compile options, or None for eager (see compile_trunk).
+        self._folded: dict[tuple[torch.dtype, torch.device], nn.Module] = {}
+        self._compiled: dict[tuple[torch.dtype | None, torch.device], object] = {}
+        self._compile_options: dict | None = None
+        self._register_load_state_dict_pre_hook(self._drop_folded)
         # channels_last sends the 1x1 convs to oneDNN instead of the slow native path on CPU:
         # RN50 alone 1.08x (fp32) / 1.2x (bf16) faster here, measured (BENCHMARKS.md).
-        # (dtype, device) -> folded copy; a plain dict, so not part of parameters or state dict.
-        self._folded: dict[tuple[torch.dtype, torch.device], nn.Module] = {}
-        # None = eager; else (dtype or None, device) -> compiled trunk (see compile_trunk).
-        self._compiled: dict[tuple[torch.dtype | None, torch.device], object] | None = None
-        self._compile_options: dict = {}
-        self._register_load_state_dict_pre_hook(self._drop_folded)
         self.to(memory_format=torch.channels_last)
         super().train(False)
 
     def _drop_folded(self, *args, **kwargs) -> None:
         self._folded.clear()
-        if self._compiled is not None:
-            self._compiled.clear()  # compiled with the old weights as constants
+        self._compiled.clear()  # compiled with the old weights as constants
 
     def _apply(self, fn, *args, **kwargs):
         # .to() / .cuda() / .half(): the folded copies describe the old tensors.
@@ -121,7 +121,7 @@ class FrozenCLIPResNet(nn.Module):
         or ``.to()`` recompiles. Compiles on the first call per dtype, device and shape.
         """
         self._compile_options = {"dynamic": False, **options}
-        self._compiled = {}
+        self._compiled.clear()
 
     def folded(self, dtype: torch.dtype) -> nn.Module:
         """The stem and layers with BatchNorms folded, in ``dtype`` (cached)."""
@@ -149,7 +149,7 @@ class FrozenCLIPResNet(nn.Module):
 
     def _call(self, low: torch.dtype | None, stem: nn.Module, layers: nn.ModuleDict,
               x: torch.Tensor) -> dict[str, torch.Tensor]:
-        if self._compiled is None:
+        if self._compile_options is None:
             return self._run(stem, layers, x)
         key = (low, x.device)
         if key not in self._compiled:

@@ -147,8 +147,9 @@ class PolicyConfig:
     position_schedule: str = "scaled_linear"
     rotation_schedule: str = "squaredcos_cap_v2"
     sampler: str = "ddpm"
-    """Inference sampler: ``ddpm`` (the full chain, the paper's), ``ddim`` (deterministic, few
-    steps) or ``dpmsolver`` (diffusers' DPM-Solver++, second order, few steps)."""
+    """Inference sampler: ``ddpm`` (the full chain, the paper's), ``ddim`` (few steps; ancestral
+    or deterministic by ``ddim_eta``) or ``dpmsolver`` (diffusers' DPM-Solver++, second order,
+    few steps)."""
     num_inference_steps: int = 0
     """Denoising steps at inference; 0 = ``num_train_timesteps`` (the full chain)."""
     ddim_eta: float = 1.0

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from patchalign.atomic import atomic_write
+from patchalign.atomic import atomic_write, write_json_atomic
 from patchalign.encoders.clip_weights import fingerprint, is_random, load_clip
 from patchalign.encoders.language import build_language_encoder
 from patchalign.encoders.vision import VisionEncoder
@@ -309,7 +309,7 @@ class PatchAlignPolicy(nn.Module):
             "frozen_fingerprint": self.frozen_fingerprint(), "includes_frozen": include_frozen,
         }
         atomic_write(directory / WEIGHTS_NAME, lambda p: save_file(state, str(p), metadata={"format": FORMAT}))
-        atomic_write(directory / CONFIG_NAME, lambda p: Path(p).write_text(json.dumps(meta, indent=2, sort_keys=True)))
+        write_json_atomic(directory / CONFIG_NAME, meta, sort_keys=True)
         return directory
 
     @classmethod
