@@ -98,12 +98,13 @@ def pybullet_projection(fov_deg: float, aspect: float, near: float, far: float) 
 def render_points(view: np.ndarray, fov: float, width: int, height: int, depth: np.ndarray) -> np.ndarray:
     """The world point seen at every pixel (column u, row v) at the given depth.
 
-    Inverts pybullet's projection chain: pixel -> NDC (CALVIN's project():
-    u = (ndc_x + 1) / 2 W, v = (1 - ndc_y) / 2 H) -> clip (w = depth) -> world.
+    Inverts pybullet's projection chain: pixel centre -> NDC (OpenGL's
+    viewport transform: u + 0.5 = (ndc_x + 1) / 2 W, v + 0.5 = (1 - ndc_y) / 2 H)
+    -> clip (w = depth) -> world.
     """
     proj = pybullet_projection(fov, width / height, 0.01, 10.0)
     v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
-    ndc_x, ndc_y = 2 * u / width - 1, 1 - 2 * v / height
+    ndc_x, ndc_y = 2 * (u + 0.5) / width - 1, 1 - 2 * (v + 0.5) / height
     z_cam = -depth
     ndc_z = (proj[2, 2] * z_cam + proj[2, 3]) / depth
     clip = np.stack([ndc_x * depth, ndc_y * depth, ndc_z * depth, depth], axis=-1)
@@ -129,7 +130,7 @@ def test_standard_camera_matches_calvins_view_matrix():
 def test_back_projection_lands_on_the_rendered_world_points():
     rng = np.random.default_rng(2)
     eye, target, up = np.array([1.5, -2.0, 1.8]), np.array([0.1, 0.2, 0.4]), np.array([0.0, 0.3, 1.0])
-    width, height, fov = 40, 30, 25.0
+    width, height, fov = 41, 31, 25.0  # odd: the principal point is a pixel centre
     view = pybullet_view_matrix(eye, target, up)
     camera = CalvinStaticCamera.from_pybullet(view.T.reshape(-1), fov, width, height)
     np.testing.assert_allclose(camera.view_matrix, CalvinStaticCamera.look_at(eye, target, up, fov, width, height).view_matrix, atol=1e-12)

@@ -73,7 +73,7 @@ def test_eval_keeps_each_benchmarks_protocol_episode_count_unless_told(monkeypat
 
     seen = []
 
-    def fake_evaluate(predictor, config, *, seeds, checkpoint):
+    def fake_evaluate(predictor, config, *, seeds, checkpoint, **kwargs):
         seen.append(getattr(config, field))
         return {"benchmark": benchmark, "checkpoint": checkpoint, "seeds": seeds, "tasks": {}, "meta": {}}
 
@@ -87,6 +87,12 @@ def test_eval_keeps_each_benchmarks_protocol_episode_count_unless_told(monkeypat
         return {}
 
     monkeypatch.setattr("patchalign.eval.report.write_report", fake_report)
+    extra = []
+    if benchmark == "calvin":  # the CLI checks the split and the instructions before evaluating
+        (tmp_path / "split" / ".hydra").mkdir(parents=True)
+        (tmp_path / "split" / ".hydra" / "merged_config.yaml").write_text("env: {}\n")
+        (tmp_path / "i.json").write_text(json.dumps({t: "x" for t in calvin.CalvinEvalConfig().task_ids}))
+        extra = ["--dataset-dir", str(tmp_path / "split"), "--instructions", str(tmp_path / "i.json")]
     for argv in ([], ["--episodes", "3"]):
-        cli.run_eval(cli.main_eval_args(["--checkpoint", "ckpt", "--benchmark", benchmark, "--out", str(tmp_path), *argv]))
+        cli.run_eval(cli.main_eval_args(["--checkpoint", "ckpt", "--benchmark", benchmark, "--out", str(tmp_path), *extra, *argv]))
     assert seen == [25, 3]

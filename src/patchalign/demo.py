@@ -47,9 +47,6 @@ def _train_variant(store: Path, run_dir: Path, fusion: str, minutes: float, seed
 
 def run_demo(args: argparse.Namespace) -> int:
     _ensure_rendering()
-    # Import the policy stack before MuJoCo creates its EGL context: importing diffusers (and
-    # through it triton) after that segfaults in libc.
-    import patchalign.policy.modeling  # noqa: F401
     from patchalign.envs.metaworld.tasks import parse_task_list
 
     tasks = parse_task_list(args.tasks)

@@ -349,6 +349,10 @@ class RgbdRenderer:
     def __init__(self, model: Any, height: int, width: int, *, settings: RenderSettings) -> None:
         import mujoco
 
+        from patchalign.envs.gl_order import import_policy_stack
+
+        import_policy_stack()  # before this process's first GL context (see patchalign.envs.gl_order)
+
         if height < 1 or width < 1:
             raise ValueError(f"image size must be positive, got height={height}, width={width}")
         self._mujoco = mujoco

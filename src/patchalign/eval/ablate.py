@@ -217,9 +217,6 @@ def run_ablation(args: argparse.Namespace) -> int:
     from patchalign.policy.configuration import FUSION_VARIANTS
 
     out = Path(args.out)
-    # Import the policy stack before MuJoCo creates its EGL context: importing diffusers (and
-    # through it triton) after that segfaults in libc.
-    import patchalign.policy.modeling  # noqa: F401
     out.mkdir(parents=True, exist_ok=True)
     variants = [v for v in args.variants.split(",") if v]
     unknown = [v for v in variants if v not in FUSION_VARIANTS]

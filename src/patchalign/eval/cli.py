@@ -4,6 +4,9 @@
                     --episodes 20 --seeds 0,1,2 --out DIR [--workers 2] [--videos 2]
     patchalign eval --oracle --preset metaworld_cpu --benchmark metaworld --tasks medium \\
                     --episodes 20 --seeds 0 --out DIR         # the closed-loop ceiling
+    patchalign eval --checkpoint CKPT --benchmark calvin --dataset-dir SPLIT     # 6 tasks x 25
+    patchalign eval --checkpoint CKPT --benchmark calvin --dataset-dir SPLIT \
+                    --calvin-protocol chains --episodes 1000                   # CALVIN's chains
 
 Writes ``results.json``, ``results.md`` and ``results.png`` into ``--out`` (the same report
 for every benchmark). The checkpoint may be a run folder (its ``checkpoints/last``, or
@@ -53,8 +56,7 @@ class CheckpointPredictor:
             self._policy = PatchAlignPolicy.from_pretrained(self.checkpoint, map_location=self.device,
                                                             **self.overrides).eval()
             if self.compile_policy:
-                # Inductor's modules load now, with the policy, before any simulator's EGL
-                # context exists (see _loaded); the compilation itself runs on the first call.
+                # Inductor's modules load with the policy; the compilation runs on the first call.
                 import torch._inductor.compile_fx  # noqa: F401
 
                 self._policy.compile_parts()
@@ -80,10 +82,8 @@ class CheckpointPredictor:
 
 def _loaded(predictor: "CheckpointPredictor") -> "CheckpointPredictor":
     """A picklable factory: ``functools.partial(_loaded, predictor)()`` is the predictor, with its
-    policy already loaded.
-
-    Loading first matters: importing diffusers (and through it triton) after MuJoCo has created
-    its EGL context segfaults in libc, so every process builds the policy before any env.
+    policy already loaded (each rollout worker loads its own copy once, before its episodes).
+    The GL import order is the env factories' job (:mod:`patchalign.envs.gl_order`).
     """
     predictor.policy  # noqa: B018 - loads the checkpoint (and its imports) now
     return predictor
@@ -120,7 +120,6 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
     closed-loop ceiling is evaluated instead: :class:`~patchalign.envs.metaworld.oracle.ExpertOracle`
     returning that config's training target, through the same rollout and report.
     """
-    import patchalign.policy.modeling  # noqa: F401 - before any EGL context (see _loaded)
     from patchalign.envs.metaworld.rollout import EnvConfig, evaluate_task
     from patchalign.envs.metaworld.tasks import validate_task
 
@@ -210,6 +209,60 @@ def _oracle_train_config(args: argparse.Namespace) -> dict[str, Any]:
     return config.to_dict()
 
 
+def _calvin_instructions(args: argparse.Namespace, train_config: dict[str, Any]) -> dict[str, str]:
+    """CALVIN's validation annotations, overridden by the training store's, overridden by --instructions."""
+    from patchalign.eval.calvin import calvin_validation_instructions, first_instructions, load_instructions
+
+    instructions = dict(calvin_validation_instructions() or {})
+    store = train_config.get("data", {}).get("store")
+    if store and Path(store).exists():
+        from patchalign.data import EpisodeStore
+        from patchalign.data.readers.calvin import instructions_of_store_tasks
+
+        instructions.update(first_instructions(instructions_of_store_tasks(EpisodeStore.open(store))))
+    if args.instructions:
+        instructions.update(load_instructions(args.instructions))
+    return instructions
+
+
+def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path, tasks: list[str], seeds: list[int]) -> dict[str, Any]:
+    from patchalign.eval.calvin import (
+        CalvinEvalConfig,
+        evaluate_calvin,
+        evaluate_calvin_chains,
+        initial_states_from_store,
+        validate_dataset_dir,
+    )
+
+    validate_dataset_dir(args.dataset_dir)  # before minutes of CALVIN's sequence search
+    cfg = _train_config(folder)
+    model = cfg["model"]
+    chains = args.calvin_protocol == "chains"
+    trials = {"trials_per_task": args.episodes} if args.episodes and not chains else {}
+    if args.max_steps:
+        trials["max_steps"] = args.max_steps
+    config = CalvinEvalConfig(**({"tasks": tuple(tasks)} if tasks else {}), **trials,
+                              nhist=int(model["num_history"]), image_size=(int(model["image_size"]),) * 2,
+                              instructions=_calvin_instructions(args, cfg), dataset_dir=args.dataset_dir)
+    if not chains:
+        config.require_instructions(config.task_ids)
+    predictor = CheckpointPredictor(str(folder), device=args.device, precision=args.precision,
+                                    sampler=args.sampler, num_inference_steps=args.num_inference_steps,
+                                    compile_policy=args.compile)
+    if chains:
+        return evaluate_calvin_chains(predictor, config, num_sequences=args.episodes or 1000, seeds=seeds,
+                                      checkpoint=str(folder))
+    initial_states = None
+    if args.initial_states == "store":
+        from patchalign.data import EpisodeStore
+
+        store = cfg.get("data", {}).get("store")
+        if not store or not Path(store).exists():
+            raise SystemExit(f"--initial-states store: the checkpoint's training store {store!r} is not here")
+        initial_states = initial_states_from_store(EpisodeStore.open(store), list(config.task_ids), config.trials_per_task)
+    return evaluate_calvin(predictor, config, initial_states=initial_states, seeds=seeds, checkpoint=str(folder))
+
+
 def run_eval(args: argparse.Namespace) -> int:
     from patchalign.eval.report import write_report
 
@@ -255,25 +308,7 @@ def run_eval(args: argparse.Namespace) -> int:
                                         compile_policy=args.compile)
         results = evaluate_rlbench(predictor, config, seeds=seeds, checkpoint=str(folder))
     else:
-        from patchalign.eval.calvin import CalvinEvalConfig, evaluate_calvin
-
-        cfg = _train_config(folder)
-        model = cfg["model"]
-        instructions = {}
-        store = cfg.get("data", {}).get("store")
-        if store and Path(store).exists():
-            from patchalign.data import EpisodeStore
-            from patchalign.data.readers.calvin import instructions_of_store_tasks
-
-            instructions = instructions_of_store_tasks(EpisodeStore.open(store))
-        trials = {"trials_per_task": args.episodes} if args.episodes else {}
-        config = CalvinEvalConfig(**({"tasks": tuple(tasks)} if tasks else {}), **trials,
-                                  nhist=int(model["num_history"]), image_size=(int(model["image_size"]),) * 2,
-                                  instructions=instructions, dataset_dir=args.dataset_dir)
-        predictor = CheckpointPredictor(str(folder), device=args.device, precision=args.precision,
-                                        sampler=args.sampler, num_inference_steps=args.num_inference_steps,
-                                        compile_policy=args.compile)
-        results = evaluate_calvin(predictor, config, seeds=seeds, checkpoint=str(folder))
+        results = _evaluate_calvin_cli(args, folder, tasks, seeds)
     paths = write_report(results, out, title=f"{args.benchmark}: {folder.name if folder else 'oracle (closed-loop ceiling)'}")
     print((out / "results.md").read_text())
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
@@ -304,7 +339,7 @@ def register(subparsers) -> None:
     p.add_argument("--replan-every", type=int, help="env steps between predictions (default: horizon/2)")
     p.add_argument("--videos", type=int, default=0, help="record this many episodes per task")
     p.add_argument("--video-format", choices=("gif", "mp4"), default="gif")
-    p.add_argument("--max-steps", type=int, help="Meta-World: episode step limit (default 500)")
+    p.add_argument("--max-steps", type=int, help="Meta-World: episode step limit (default 500); CALVIN: steps per subtask (default 360)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     p.add_argument("--sampler", choices=("ddpm", "ddim", "dpmsolver"))
@@ -312,6 +347,15 @@ def register(subparsers) -> None:
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the policy (backbone and expert; the first prediction compiles: ~1 min on CPU)")
     p.add_argument("--dataset-dir", help="CALVIN: the data set split (its .hydra config builds the env)")
+    p.add_argument("--calvin-protocol", choices=("tasks", "chains"), default="tasks",
+                   help="CALVIN: 'tasks' = the paper's per-task trials (--episodes trials per task, default 25); "
+                        "'chains' = CALVIN's long-horizon protocol (--episodes sequences of 5 subtasks, default 1000)")
+    p.add_argument("--initial-states", choices=("calvin", "store"), default="calvin",
+                   help="CALVIN tasks protocol: trials start from CALVIN's evaluation sequences (default) or from the "
+                        "start states of the checkpoint's training demos")
+    p.add_argument("--instructions",
+                   help="CALVIN: instructions per task id, a JSON {task: text} or CALVIN's annotation YAML "
+                        "(default: calvin_models' validation annotations, then the training store's)")
     p.set_defaults(func=run_eval)
 
 

@@ -325,4 +325,7 @@ class _RLBenchEnvironment:
 
 def make_rlbench_env(config: RLBenchEvalConfig) -> Any:
     """Launch RLBench for ``config`` (raises :class:`RLBenchNotInstalledError` with install steps)."""
+    from patchalign.envs.gl_order import import_policy_stack
+
+    import_policy_stack()  # before CoppeliaSim's GL context (see patchalign.envs.gl_order)
     return _RLBenchEnvironment(config)

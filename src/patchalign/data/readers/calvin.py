@@ -30,9 +30,13 @@ found with the project's code search; our words):
   follow the simulator.
 * The static camera is a pybullet camera: the view matrix V (world to an
   OpenGL camera: x right, y up, looking down -z), a vertical field of view,
-  square pixels. CALVIN back-projects pixel (column u, row v) with metric
-  depth d as x = (u - W//2) d / f, y = -(v - H//2) d / f, z = -d in the
-  camera frame, f = H / (2 tan(fov / 2)), then applies inverse(V).
+  square pixels. pybullet renders pixel (column u, row v) through NDC
+  x = 2 (u + 0.5) / W - 1, y = 1 - 2 (v + 0.5) / H: its principal point is
+  ((W - 1) / 2, (H - 1) / 2) in integer pixel coordinates. We back-project
+  with exactly that. CALVIN's own ``deproject`` uses (W // 2, H // 2), half a
+  pixel off (a 2.6 mm median shift of the static point cloud); reader and
+  evaluation adapter share :meth:`CalvinStaticCamera.intrinsics`, so training
+  and evaluation agree either way.
 * Language segment ranges are inclusive: CALVIN's and 3DDA's loaders read
   ``range(start, end + 1)``.
 * The standard static camera (the data set's ``merged_config.yaml``):
@@ -279,9 +283,9 @@ class CalvinStaticCamera:
         return self.height / (2.0 * math.tan(math.radians(self.fov_deg) / 2.0))
 
     def intrinsics(self) -> np.ndarray:
-        """``(3, 3)`` OpenCV pinhole matrix; the centre is at (W // 2, H // 2) as in CALVIN."""
+        """``(3, 3)`` OpenCV pinhole matrix of pybullet's projection: centre ((W - 1) / 2, (H - 1) / 2)."""
         f = self.focal
-        return np.array([[f, 0.0, self.width // 2], [0.0, f, self.height // 2], [0.0, 0.0, 1.0]])
+        return np.array([[f, 0.0, (self.width - 1) / 2.0], [0.0, f, (self.height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
     def extrinsics(self) -> np.ndarray:
         """``(4, 4)`` camera-to-world in the OpenCV convention.
