@@ -248,3 +248,39 @@ def test_compiled_policy_predicts_what_the_eager_one_does():
     expected = eager.predict_action(batch, generator=torch.Generator().manual_seed(3))
     got = compiled.predict_action(batch, generator=torch.Generator().manual_seed(3))
     assert torch.allclose(got, expected, atol=1e-4)
+
+
+@pytest.mark.parametrize("fusion", ["patchalign", "baseline", "global_injection"])
+def test_dropping_tokens_without_geometry_changes_nothing(monkeypatch, fusion):
+    """The expert drops the scene tokens no sample needs (exact: they are masked everywhere)."""
+    import patchalign.policy.expert as expert
+
+    cfg = tiny_config(fusion=fusion, horizon=4)
+    torch.manual_seed(0)
+    policy = PatchAlignPolicy(cfg).eval()
+    batch = make_batch(cfg, 3, seed=5)
+    batch["pcd"][:, :, :, :, : cfg.image_size // 4] = float("nan")  # a quarter of every view has no depth
+    batch["pcd"][1, :, :, : cfg.image_size // 2] = float("nan")  # and half of sample 1's
+    batch["sample_seeds"] = torch.tensor([11, 12, 13])  # every random draw of the loss from its sample's seed
+    seen = []
+    real = expert.drop_invalid
+
+    def spy(scene):
+        out = real(scene)
+        seen.append((scene.tokens.shape[1], out.tokens.shape[1]))
+        return out
+
+    def run(drop):
+        monkeypatch.setattr(expert, "drop_invalid", spy if drop else (lambda scene: scene))
+        loss = policy.compute_losses(batch)
+        action = policy.predict_action({k: v for k, v in batch.items() if k not in ("action", "sample_seeds")},
+                                       generator=torch.Generator().manual_seed(4))
+        return loss, action
+
+    loss_full, action_full = run(drop=False)
+    loss_dropped, action_dropped = run(drop=True)
+    full, kept = seen[0]
+    assert kept < full  # the test drops something
+    for key in loss_full:
+        torch.testing.assert_close(loss_dropped[key], loss_full[key], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(action_dropped, action_full, rtol=1e-4, atol=1e-5)

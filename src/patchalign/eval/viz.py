@@ -510,7 +510,23 @@ def capture_scene(policy: PatchAlignPolicy, batch: dict[str, Any], *, attention:
         if kv is None:
             kv = layer.project_context(last["context"], last.get("rotary_context"))
         weights = attention_weights(layer, last["x"], last["cond"], kv, last.get("rotary_x"), last.get("key_valid"))
+        weights = _on_full_grid(weights, scene.valid)
     return SceneCapture(scene, weights, prediction, len(calls))
+
+
+def _on_full_grid(weights: "torch.Tensor", valid: "torch.Tensor") -> "torch.Tensor":
+    """``(B, h, L, S')`` weights over the tokens the expert kept -> ``(B, h, L, S)`` over the fusion's.
+
+    The expert drops tokens without geometry (:func:`patchalign.policy.expert.drop_invalid`);
+    they had weight 0, and get it back at their grid positions.
+    """
+    from patchalign.policy.expert import valid_first_index
+
+    index = valid_first_index(valid)
+    if index is None or weights.shape[-1] == valid.shape[1]:
+        return weights
+    full = weights.new_zeros(*weights.shape[:-1], valid.shape[1])
+    return full.scatter(-1, index[:, None, None, :].expand_as(weights), weights)
 
 
 # ---------------------------------------------------------------------------- figures

@@ -3,7 +3,8 @@
 It reads scene tokens and does not know which fusion produced them. Work is split in two:
 
 - :meth:`ActionExpert.encode_context` — everything that depends only on the observation:
-  scene tokens cross-attend to language (2 layers), gripper-history queries cross-attend to
+  the scene tokens without geometry that no sample of the batch needs are dropped
+  (:func:`drop_invalid`; they are masked everywhere, so this is exact), scene tokens cross-attend to language (2 layers), gripper-history queries cross-attend to
   the scene (3 layers), FPS picks 1/5 of the scene tokens as self-attention context, and the
   cross-attention keys/values of the scene are projected for every denoising layer;
 - :meth:`ActionExpert.denoise` — one denoising step: the noisy trajectory (xyz + 6D) is
@@ -71,11 +72,46 @@ class ExpertContext:
         return ExpertContext(**{f.name: cast(getattr(self, f.name)) for f in fields(self)})
 
 
-def sample_context(scene: SceneTokens, fraction: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """FPS (on token xyz, valid tokens only) keeps ``ceil(fraction·S)`` scene tokens."""
+def valid_first_index(valid: torch.Tensor) -> torch.Tensor | None:
+    """Indices that put each sample's valid tokens first, in their order, cut to the most valid.
+
+    Args:
+        valid: ``(B, S)`` bool.
+
+    Returns:
+        ``(B, S')`` int64 with S' = the largest number of valid tokens of any sample (the rest
+        of a row are invalid tokens, in order), or None when S' = S (nothing to drop).
+    """
+    keep = int(valid.sum(dim=1).max())
+    if keep >= valid.shape[1]:
+        return None
+    return torch.argsort((~valid).to(torch.uint8), dim=1, stable=True)[:, :keep]
+
+
+def drop_invalid(scene: SceneTokens) -> SceneTokens:
+    """The scene without the tokens that no sample of the batch needs.
+
+    Invalid tokens are masked out of every attention, so carrying them only costs time; this
+    keeps ``max_b(valid count)`` tokens per sample (valid first, order kept) and is exact up to
+    float summation order. ``regions`` / ``patch_region`` stay those of the full grid.
+    """
+    index = valid_first_index(scene.valid)
+    if index is None:
+        return scene
+    return SceneTokens(gather(scene.tokens, index), gather(scene.xyz, index),
+                       torch.gather(scene.valid, 1, index), scene.injected, scene.regions, scene.patch_region)
+
+
+def sample_context(scene: SceneTokens, fraction: float, total: int | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """FPS (on token xyz, valid tokens only) keeps ``ceil(fraction·total)`` scene tokens.
+
+    ``total``: the token count the fraction refers to (default the scene's; the full grid's when
+    the scene has had its invalid tokens dropped, so that dropping changes nothing).
+    """
     s = scene.tokens.shape[1]
-    k = max(1, math.ceil(fraction * s))
-    if k >= s:
+    total = s if total is None else total
+    k = max(1, math.ceil(fraction * total))
+    if k >= total:
         return scene.tokens, scene.xyz, scene.valid
     idx = farthest_point_sample(scene.xyz.detach().float(), k, valid=scene.valid, start="any")
     valid = torch.gather(scene.valid, 1, idx)
@@ -133,6 +169,8 @@ class ActionExpert(nn.Module):
             language: ``(B, T, D_lang)`` token features; language_valid ``(B, T)``.
             history_pose: ``(B, nhist, 10)`` gripper history: normalised xyz, 6D rotation, openness.
         """
+        total = scene.tokens.shape[1]
+        scene = drop_invalid(scene)
         lang = self.language_in(language.to(self.language_in.weight.dtype))
         tokens = scene.tokens
         for layer in self.language_layers:
@@ -149,7 +187,7 @@ class ActionExpert(nn.Module):
 
         cross_kv = [layer.project_context(tokens, scene_rotary) for layer in self.cross_layers]
         fused = SceneTokens(tokens, scene.xyz, scene.valid)
-        context, context_xyz, context_valid = sample_context(fused, self.config.context_fraction)
+        context, context_xyz, context_valid = sample_context(fused, self.config.context_fraction, total)
         return ExpertContext(
             scene_valid=scene.valid, scene_rotary=scene_rotary, cross_kv=cross_kv, context=context,
             context_xyz=context_xyz, context_valid=context_valid, history=history,
