@@ -139,3 +139,27 @@ def test_cli_end_to_end_with_a_lazily_loaded_checkpoint(split, tmp_path):
     assert tasks["open_drawer"]["steps"] == [[20]] and tasks["open_drawer"]["successes"] == [0.0]
     # A random policy does not lift the block: the stacking trial is lost in its setup.
     assert tasks["stack_block"]["setup_failures"] == [1] and tasks["stack_block"]["setup"][0].startswith("lift_")
+
+
+def test_cli_chains_with_calvins_own_instructions(split, tmp_path):
+    """CALVIN's chains protocol end to end; the instructions are calvin_models' validation annotations."""
+    sys.path.insert(0, os.path.dirname(__file__))
+    from conftest import tiny_config
+
+    from patchalign.eval.calvin import calvin_validation_instructions
+    from patchalign.policy.modeling import PatchAlignPolicy
+
+    assert len(calvin_validation_instructions()) == 34
+    ckpt = PatchAlignPolicy(tiny_config(horizon=10)).save_pretrained(tmp_path / "ckpt")
+    out = tmp_path / "chains"
+    proc = subprocess.run(
+        [sys.executable, "-m", "patchalign", "eval", "--benchmark", "calvin", "--checkpoint", str(ckpt),
+         "--dataset-dir", str(split), "--calvin-protocol", "chains", "--episodes", "2", "--max-steps", "10",
+         "--out", str(out)],
+        capture_output=True, text=True, timeout=900, env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
+    results = json.loads((out / "results.json").read_text())
+    assert list(results["tasks"]) == [f"{k} in a row" for k in range(1, 6)]
+    assert results["meta"]["average_length"] == [0.0]  # a random policy completes nothing in 10 steps
+    assert sum(v["attempts"] for v in results["meta"]["per_subtask"][0].values()) == 2

@@ -4,13 +4,17 @@
    targets, resumable);
 2. train the ``metaworld_cpu`` preset with ``fusion="patchalign"`` for its share of the
    budget, then — if the budget allows — the 3DDA ``baseline`` with the same share;
-3. evaluate each on fresh episodes (evaluation seeds never overlap collection seeds);
+3. evaluate each on fresh episodes (evaluation seeds never overlap collection seeds), with a
+   200-step limit;
 4. print the success table, PatchAlign beside the baseline.
 
 Everything lands in ``--out`` and every stage resumes: re-running the command skips finished
 collection, continues unfinished training (from ``checkpoints/last``) and reuses finished
-evaluations. The default budget is 30 minutes on 2 cores; the numbers it prints are what a
-30-minute CPU run gives (low), not the paper's.
+evaluations. The default budget is 30 minutes on 2 cores: before training, one evaluation
+episode of an untrained policy is timed on this machine (the worst case: it runs the whole
+step limit), the evaluations are planned from it, and the rest is training, both variants side
+by side at one torch thread each. The numbers it prints are what a 30-minute CPU run gives,
+not the paper's.
 """
 
 from __future__ import annotations
@@ -26,7 +30,13 @@ log = logging.getLogger(__name__)
 
 PRESET = "metaworld_cpu"
 DEMO_TASKS = "reach-v3,button-press-topdown-v3,drawer-close-v3"
-SECONDS_PER_EVAL_EPISODE = 30.0  # measured 35-70 s per 500-step episode on a loaded 2-core VM, less when idle
+# The demo tasks' experts finish in 40-85 steps; RESULTS.md evaluates them with this limit.
+EPISODE_STEPS = 200
+# Time outside the trainer's own budget clock: process start, imports, building the policy
+# and the data loader, the final validation and checkpoint, the report.
+STARTUP_SECONDS = 90.0
+# Planned evaluation time is the probe's worst case times this (the machine's load varies).
+EVAL_MARGIN = 1.1
 
 
 def _ensure_rendering() -> None:
@@ -34,22 +44,95 @@ def _ensure_rendering() -> None:
         os.environ["MUJOCO_GL"] = "egl"
 
 
-def _train_variant(store: Path, run_dir: Path, fusion: str, minutes: float, seed: int, overrides: list[str]) -> dict:
+def _train_variant(store: Path, run_dir: Path, fusion: str, minutes: float, seed: int, overrides: list[str],
+                   progress: bool = True) -> dict:
     from patchalign.train.config import apply_overrides, load_preset
     from patchalign.train.trainer import fit_once
 
     config = apply_overrides(load_preset(PRESET), [
         f"data.store={json.dumps(str(store))}", f"model.fusion={json.dumps(fusion)}",
-        f"time_budget_minutes={minutes}", f"seed={seed}", *overrides,
+        f"time_budget_minutes={minutes}", f"seed={seed}", "num_threads=1",
+        f"progress={json.dumps(progress)}", *overrides,
     ])
     return fit_once(config, run_dir)
+
+
+def _evaluate(checkpoint: Path | None, tasks: list[str], episodes: int, seed: int, workers: int, videos: int,
+              video_dir: Path | None) -> dict:
+    from patchalign.eval.cli import evaluate_metaworld
+
+    return evaluate_metaworld(
+        checkpoint, tasks=tasks, episodes=episodes, seeds=[seed], replan_every=None, workers=workers,
+        videos=videos, video_dir=video_dir, video_format="gif", device="cpu", precision="bf16", sampler=None,
+        num_inference_steps=None, max_steps=EPISODE_STEPS, progress=False,
+    )
+
+
+def probe_episode_seconds(out: Path, task: str, seed: int, overrides: list[str]) -> float:
+    """Wall time of one evaluation episode of an untrained PatchAlign policy on ``task``.
+
+    An untrained policy does not succeed, so its episode runs the full step limit: the worst
+    case of a trained one, measured on this machine under its current load, one thread.
+    """
+    import torch
+
+    from patchalign.policy.modeling import PatchAlignPolicy
+    from patchalign.train.config import apply_overrides, load_preset
+
+    torch.set_num_threads(1)
+    model = apply_overrides(load_preset(PRESET), ["model.fusion=\"patchalign\"", *overrides]).model
+    folder = out / "probe_policy"
+    if not (folder / "model.safetensors").is_file():
+        PatchAlignPolicy(model).save_pretrained(folder)
+    tic = time.monotonic()
+    _evaluate(folder, [task], 1, seed + 10_000, 1, 0, None)  # a seed the evaluations never use
+    return time.monotonic() - tic
+
+
+def plan_training_minutes(budget_s: float, spent_s: float, eval_s: float, variants: int, parallel: bool) -> float:
+    """Training minutes per variant that fit the rest of the budget.
+
+    Args:
+        budget_s: the whole budget; spent_s: used so far (collection, the probe).
+        eval_s: planned evaluation time of one variant.
+        variants: how many variants train; parallel: whether they run side by side.
+    """
+    rounds = 1 if parallel else variants
+    left = budget_s - spent_s - rounds * (eval_s + STARTUP_SECONDS)
+    return max(0.5, left / rounds / 60)
+
+
+def _variant_job(job: dict) -> dict:
+    """Train, then evaluate, one variant (in its own process when the variants run in parallel)."""
+    _ensure_rendering()
+    import torch
+
+    from patchalign.eval.report import write_report
+
+    torch.set_num_threads(1)
+    run_dir = Path(job["run_dir"])
+    summary = _train_variant(Path(job["store"]), run_dir, job["fusion"], job["minutes"], job["seed"],
+                             job["overrides"], progress=job["progress"])
+    if summary.get("stopped_by") == "signal":
+        # An unfinished checkpoint must not be evaluated: its results would be reused as final.
+        return {"fusion": job["fusion"], "interrupted": True}
+    report_dir = run_dir / "eval"
+    if (report_dir / "results.json").is_file():
+        return {"fusion": job["fusion"], "results": json.loads((report_dir / "results.json").read_text())}
+    tic = time.monotonic()
+    results = _evaluate(run_dir.resolve() / "checkpoints" / "last", job["tasks"], job["episodes"], job["seed"],
+                        1, job["videos"], report_dir / "videos" if job["videos"] else None)
+    results["meta"]["demo_eval_seconds"] = round(time.monotonic() - tic, 1)
+    results["meta"]["train_steps"] = summary.get("step")
+    write_report(results, report_dir, title=f"Meta-World demo: {job['fusion']}")
+    return {"fusion": job["fusion"], "results": results}
 
 
 def run_demo(args: argparse.Namespace) -> int:
     _ensure_rendering()
     from patchalign.envs.metaworld.tasks import parse_task_list
 
-    tasks = parse_task_list(args.tasks)
+    tasks = list(parse_task_list(args.tasks))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
@@ -57,7 +140,6 @@ def run_demo(args: argparse.Namespace) -> int:
 
     store = out / "data"
     from patchalign.envs.metaworld.collect import CollectConfig, collect
-
     from patchalign.train.config import load_preset
 
     # The demonstrations are what the preset trains on: its cameras, image size and target.
@@ -70,53 +152,47 @@ def run_demo(args: argparse.Namespace) -> int:
         print(report.summary())
 
     variants = ["patchalign"] if args.skip_baseline else ["patchalign", "baseline"]
-    eval_seconds = len(tasks) * args.episodes * SECONDS_PER_EVAL_EPISODE
-    spent = time.monotonic() - started
-    train_minutes = max(1.0, (budget - spent - len(variants) * eval_seconds) / len(variants) / 60)
-    print(f"budget: {args.budget_minutes:.0f} min total; {train_minutes:.1f} min of training per variant, "
-          f"{len(tasks)} tasks x {args.episodes} evaluation episodes")
+    # One torch thread per process: on a 2-core machine with other work, two threads per process
+    # collapse (BENCHMARKS.md); two variants then train side by side, one core each.
+    parallel = len(variants) > 1 and (os.cpu_count() or 1) >= 2 and not args.sequential
+    episode_s = probe_episode_seconds(out, tasks[0], args.seed, args.set or [])
+    eval_s = EVAL_MARGIN * episode_s * len(tasks) * args.episodes
+    train_minutes = plan_training_minutes(budget, time.monotonic() - started, eval_s, len(variants), parallel)
+    print(f"budget: {args.budget_minutes:.0f} min total; an evaluation episode takes up to {episode_s:.0f} s here "
+          f"({EPISODE_STEPS} steps), so {len(tasks)} tasks x {args.episodes} episodes plan {eval_s / 60:.1f} min per "
+          f"variant; {train_minutes:.1f} min of training per variant, "
+          f"{'the variants side by side, one thread each' if parallel else 'one variant after the other'}")
+    jobs = [{"fusion": f, "store": str(store), "run_dir": str(out / "runs" / f), "minutes": train_minutes,
+             "seed": args.seed, "overrides": args.set or [], "tasks": tasks, "episodes": args.episodes,
+             "videos": args.videos, "progress": i == 0} for i, f in enumerate(variants)]
+    if parallel:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
 
-    from patchalign.eval.cli import evaluate_metaworld
-    from patchalign.eval.report import aggregate, write_report
+        with ProcessPoolExecutor(len(jobs), mp_context=multiprocessing.get_context("spawn")) as pool:
+            outcomes = list(pool.map(_variant_job, jobs))
+    else:
+        outcomes = [_variant_job(job) for job in jobs]
+    if any(o.get("interrupted") for o in outcomes):
+        print("interrupted while training; rerun the same command to resume")
+        return 130
 
-    reports = {}
-    for fusion in variants:
-        left = budget - (time.monotonic() - started)
-        if fusion != variants[0] and left < train_minutes * 60 + eval_seconds:
-            print(f"skipping {fusion}: {left / 60:.1f} min left of the budget (needs "
-                  f"{(train_minutes * 60 + eval_seconds) / 60:.1f}); rerun with a larger --budget-minutes")
-            break
-        run_dir = out / "runs" / fusion
-        summary = _train_variant(store, run_dir, fusion, train_minutes, args.seed, args.set or [])
-        if summary.get("stopped_by") == "signal":
-            # An unfinished checkpoint must not be evaluated: its results would be reused as final.
-            print(f"interrupted while training {fusion}; rerun the same command to resume")
-            return 130
-        report_dir = run_dir / "eval"
-        if (report_dir / "results.json").is_file():
-            reports[fusion] = json.loads((report_dir / "results.json").read_text())
-            continue
-        results = evaluate_metaworld(
-            run_dir.resolve() / "checkpoints" / "last", tasks=tasks, episodes=args.episodes, seeds=[args.seed],
-            replan_every=None, workers=args.workers, videos=args.videos,
-            video_dir=report_dir / "videos" if args.videos else None, video_format="gif", device="cpu",
-            precision="bf16", sampler=None, num_inference_steps=None,
-        )
-        write_report(results, report_dir, title=f"Meta-World demo: {fusion}")
-        reports[fusion] = results
+    from patchalign.eval.report import aggregate
 
-    print("\nsuccess rate (%), Meta-World, "
-          f"{args.episodes} episodes per task, seed {args.seed}, random CLIP weights, CPU demo budget:")
-    header = "| task | " + " | ".join(reports) + " |"
-    print(header)
-    print("|" + "---|" * (len(reports) + 1))
-    aggregates = {name: aggregate(r) for name, r in reports.items()}
+    results = {o["fusion"]: o["results"] for o in outcomes}
+    print(f"\nsuccess rate (%), Meta-World, {args.episodes} episodes per task ({EPISODE_STEPS}-step limit), "
+          f"seed {args.seed}, random CLIP weights, CPU demo budget:")
+    print("| task | " + " | ".join(results) + " |")
+    print("|" + "---|" * (len(results) + 1))
+    aggregates = {name: aggregate(r) for name, r in results.items()}
     by_task = {name: {score.task: score for score in agg.tasks} for name, agg in aggregates.items()}
     for task in tasks:
-        cells = [f"{100 * by_task[n][task].mean:.0f}" for n in reports]
-        print(f"| {task} | " + " | ".join(cells) + " |")
+        print(f"| {task} | " + " | ".join(f"{100 * by_task[n][task].mean:.0f}" for n in results) + " |")
     print("| **mean** | " + " | ".join(f"{100 * a.mean:.1f}" for a in aggregates.values()) + " |")
-    print(f"\ntotal time {(time.monotonic() - started) / 60:.1f} min; everything is in {out}")
+    steps = ", ".join(f"{n} {r['meta'].get('train_steps')}" for n, r in results.items())
+    print(f"training steps: {steps}")
+    print(f"\ntotal time {(time.monotonic() - started) / 60:.1f} min of a {args.budget_minutes:.0f}-minute budget; "
+          f"everything is in {out}")
     return 0
 
 
@@ -131,6 +207,9 @@ def register(subparsers) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel evaluation processes")
     p.add_argument("--videos", type=int, default=0, help="record this many evaluation episodes per task")
     p.add_argument("--skip-baseline", action="store_true", help="train and evaluate PatchAlign only")
+    p.add_argument("--sequential", action="store_true",
+                   help="train the variants one after the other (default: side by side, one thread each, "
+                        "when the machine has 2 or more cores)")
     p.add_argument("--out", default="demo_out")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a metaworld_cpu field")
     p.set_defaults(func=run_demo)
