@@ -8,6 +8,7 @@ without PyBullet. test_calvin_real.py runs the same code against the real simula
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from types import SimpleNamespace
 
@@ -384,13 +385,8 @@ def test_calvin_gripper_threshold_and_action_layout():
     np.testing.assert_allclose(euler, [0.1, 0.2, 0.3], atol=1e-9)
 
 
+@pytest.mark.skipif(importlib.util.find_spec("calvin_env") is not None, reason="calvin_env is installed here")
 def test_calvin_without_the_simulator_explains_the_install(tmp_path):
-    pytest.importorskip("torch")
-    try:
-        import calvin_env  # noqa: F401
-        pytest.skip("calvin_env is installed here")
-    except ImportError:
-        pass
     (tmp_path / ".hydra").mkdir()
     (tmp_path / ".hydra" / "merged_config.yaml").write_text("env: {}\n")
     with pytest.raises(CalvinNotInstalledError, match="calvin_env"):

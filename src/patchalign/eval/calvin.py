@@ -422,6 +422,18 @@ def _close(env: Any) -> None:
         close()
 
 
+def _results(config: CalvinEvalConfig, checkpoint: str | None, seeds: Sequence[int], tasks: dict[str, Any],
+             **meta: Any) -> dict[str, Any]:
+    """Both protocols' results in the report format (:func:`patchalign.eval.report.write_report`)."""
+    return {
+        "benchmark": "calvin",
+        "checkpoint": checkpoint,
+        "seeds": [int(s) for s in seeds],
+        "tasks": tasks,
+        "meta": {**meta, "max_steps": config.max_steps, "execute_steps": config.execute_steps, "nhist": config.nhist},
+    }
+
+
 def evaluate_calvin(
     predictor: Predictor,
     config: CalvinEvalConfig | None = None,
@@ -490,19 +502,9 @@ def evaluate_calvin(
                 logger.info("%s seed %s: %d/%d successes (%d lost in setup)", task, seed, wins, config.trials_per_task, setup_failures)
     finally:
         _close(env)
-    return {
-        "benchmark": "calvin",
-        "checkpoint": checkpoint,
-        "seeds": [int(s) for s in seeds],
-        "tasks": tasks,
-        "meta": {
-            "protocol": "tasks: trajectory mode, one env step per predicted pose; setup subtasks first where a "
-                        "task's precondition is not an initial condition",
-            "max_steps": config.max_steps,
-            "execute_steps": config.execute_steps,
-            "nhist": config.nhist,
-        },
-    }
+    return _results(config, checkpoint, seeds, tasks,
+                    protocol="tasks: trajectory mode, one env step per predicted pose; setup subtasks first where "
+                             "a task's precondition is not an initial condition")
 
 
 def evaluate_calvin_chains(
@@ -560,20 +562,9 @@ def evaluate_calvin_chains(
             logger.info("chains seed %s: average length %.2f", seed, average[-1])
     finally:
         _close(env)
-    return {
-        "benchmark": "calvin",
-        "checkpoint": checkpoint,
-        "seeds": [int(s) for s in seeds],
-        "tasks": tasks,
-        "meta": {
-            "protocol": f"chains: {len(sequences)} sequences of up to {length} subtasks, each until a subtask fails",
-            "average_length": average,
-            "per_subtask": per_subtask,
-            "max_steps": config.max_steps,
-            "execute_steps": config.execute_steps,
-            "nhist": config.nhist,
-        },
-    }
+    return _results(config, checkpoint, seeds, tasks,
+                    protocol=f"chains: {len(sequences)} sequences of up to {length} subtasks, each until a subtask fails",
+                    average_length=average, per_subtask=per_subtask)
 
 
 # ------------------------------------------------------------ initial states
