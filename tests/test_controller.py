@@ -251,7 +251,7 @@ def test_rollout_rejects_bad_predictions_and_settings(mw):
 
     with pytest.raises(ValueError, match="replan_every"):
         run_episode("reach-v3", HoldPredictor(4), seed=0, nhist=2, horizon=4, replan_every=5)
-    with pytest.raises(ValueError, match=r"\(B=1, L=6, 8\)"):
+    with pytest.raises(ValueError, match="returned L=4 poses, expected 6"):
         run_episode("reach-v3", HoldPredictor(4), seed=0, nhist=2, horizon=6, replan_every=2,
                     env_config=EnvConfig(image_size=32))
     with pytest.raises(ValueError, match="valid v3 tasks"):

@@ -59,7 +59,8 @@ from patchalign.data.readers.calvin import (
     resolve_tasks,
     robot_obs_to_pose,
 )
-from patchalign.eval import PoseHistory, Predictor, checked_prediction, reset_predictor
+from patchalign.eval.runner import StepOutcome, run_closed_loop
+from patchalign.policy.closed_loop import ClosedLoop, Observation, PoseHistory, Predictor, observation_batch
 
 if TYPE_CHECKING:
     from patchalign.data import EpisodeStore
@@ -279,6 +280,20 @@ def static_camera_of(env: Any, name: str = "static") -> CalvinStaticCamera:
     return CalvinStaticCamera.from_pybullet(cam.viewMatrix, cam.fov, cam.width, cam.height, source=f"env camera {name!r}")
 
 
+def calvin_observation(obs: Mapping[str, Any], camera: CalvinStaticCamera, instruction: str, task: str) -> Observation:
+    """A CALVIN observation -> the benchmark-neutral :class:`Observation`: the static camera's
+    ``rgb`` (1, 3, H, W) uint8 and ``pcd`` (1, 3, H, W) world xyz from its depth, ``pose`` (8,) xyzw."""
+    try:
+        rgb = np.asarray(obs["rgb_obs"]["rgb_static"])
+        depth = np.asarray(obs["depth_obs"]["depth_static"])
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"CALVIN observation lacks rgb_obs.rgb_static / depth_obs.depth_static ({err!r})") from err
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or depth.shape != rgb.shape[:2]:
+        raise ValueError(f"CALVIN static camera: expected rgb (H, W, 3) and depth (H, W), got {rgb.shape} and {depth.shape}")
+    return Observation(pose=robot_obs_to_pose(obs["robot_obs"]), instruction=instruction, task=task,
+                       rgb=rgb.transpose(2, 0, 1)[None], pcd=camera.point_cloud(depth)[None])
+
+
 def observation_to_batch(
     obs: Mapping[str, Any],
     camera: CalvinStaticCamera,
@@ -287,35 +302,15 @@ def observation_to_batch(
     task: str,
     image_size: tuple[int, int] | None = None,
 ) -> dict[str, Any]:
-    """A CALVIN observation -> the canonical one-sample batch.
+    """A CALVIN observation -> the canonical one-sample batch (:func:`observation_batch`).
 
     Returns:
         ``rgb`` (1, 1, 3, H, W) float in [0, 1], ``pcd`` (1, 1, 3, H, W)
         world xyz from the static depth, ``gripper_history`` (1, nhist, 8)
         xyzw, ``instruction`` and ``task`` as one-element lists.
     """
-    import torch
-
-    from patchalign.data.sampler import resize_images
-
-    try:
-        rgb = np.asarray(obs["rgb_obs"]["rgb_static"])
-        depth = np.asarray(obs["depth_obs"]["depth_static"])
-    except (KeyError, TypeError) as err:
-        raise ValueError(f"CALVIN observation lacks rgb_obs.rgb_static / depth_obs.depth_static ({err!r})") from err
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or depth.shape != rgb.shape[:2]:
-        raise ValueError(f"CALVIN static camera: expected rgb (H, W, 3) and depth (H, W), got {rgb.shape} and {depth.shape}")
-    rgb_t = torch.from_numpy(rgb.astype(np.float32) / 255.0).permute(2, 0, 1)[None, None]
-    pcd_t = torch.from_numpy(camera.point_cloud(depth))[None, None]
-    if image_size is not None:
-        rgb_t, pcd_t = resize_images(rgb_t, pcd_t, tuple(image_size))
-    return {
-        "rgb": rgb_t,
-        "pcd": pcd_t,
-        "instruction": [instruction],
-        "gripper_history": torch.from_numpy(history.array())[None],
-        "task": [task],
-    }
+    return observation_batch(calvin_observation(obs, camera, instruction, task), history.array(),
+                             image_size=None if image_size is None else tuple(image_size))
 
 
 def pose_to_calvin_action(pose: np.ndarray, *, gripper_threshold: float = 0.5) -> tuple[tuple[float, ...], ...]:
@@ -371,29 +366,30 @@ def run_chain(
     """
     obs = _reset(env, state)
     camera = static_camera_of(env, config.static_camera)
+    image_size = None if config.image_size is None else tuple(config.image_size)
+    policy = ClosedLoop(predictor, nhist=config.nhist, replan_every=config.execute_steps, image_size=image_size)
     outcomes: list[SubtaskOutcome] = []
     for task in subtasks:
         start_info = env.get_info()
-        reset_predictor(predictor)
-        history = PoseHistory(config.nhist, robot_obs_to_pose(obs["robot_obs"]))
+        policy.reset()
         instruction = config.instructions[task]
-        steps, success = 0, False
-        while steps < config.max_steps and not success:
-            batch = observation_to_batch(obs, camera, instruction, history, task, config.image_size)
-            trajectory = checked_prediction(predictor, batch)
-            if config.execute_steps is not None:
-                trajectory = trajectory[: config.execute_steps]
-            for pose in trajectory:
-                obs, _, _, info = env.step(pose_to_calvin_action(pose, gripper_threshold=config.gripper_threshold))
-                steps += 1
-                history.push(robot_obs_to_pose(obs["robot_obs"]))
-                if task in oracle.get_task_info_for_set(start_info, info, {task}):
-                    success = True
-                    break
-                if steps >= config.max_steps:
-                    break
-        outcomes.append(SubtaskOutcome(task, success, steps))
-        if not success:
+        latest = {"obs": obs}
+
+        def step(pose: np.ndarray, images: bool) -> StepOutcome:
+            raw, _, _, info = env.step(pose_to_calvin_action(pose, gripper_threshold=config.gripper_threshold))
+            latest["obs"] = raw
+            solved = task in oracle.get_task_info_for_set(start_info, info, {task})
+            if images:
+                return StepOutcome(calvin_observation(raw, camera, instruction, task), success=solved)
+            # The depth is unprojected only for the observations that a plan reads.
+            pose_only = Observation(pose=robot_obs_to_pose(raw["robot_obs"]), instruction=instruction, task=task)
+            return StepOutcome(pose_only, success=solved)
+
+        result = run_closed_loop(policy, step, calvin_observation(obs, camera, instruction, task),
+                                 max_steps=config.max_steps)
+        obs = latest["obs"]
+        outcomes.append(SubtaskOutcome(task, result.success, result.steps))
+        if not result.success:
             break
     return outcomes
 

@@ -37,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from patchalign.eval import PoseHistory, Predictor, checked_prediction, reset_predictor
+from patchalign.eval.runner import StepOutcome, run_closed_loop
+from patchalign.policy.closed_loop import ClosedLoop, Observation, PoseHistory, Predictor, observation_batch
 
 logger = logging.getLogger(__name__)
 
@@ -132,18 +133,12 @@ def _rlbench_pose(obs: Any) -> np.ndarray:
     return poses_to_xyzw(pose[None], order="xyzw", name="RLBench observation gripper_pose")[0]
 
 
-def observation_to_batch(
-    obs: Any, instruction: str, history: PoseHistory, cameras: Sequence[str], task: str
-) -> dict[str, Any]:
-    """An RLBench observation -> the canonical one-sample batch.
+def rlbench_observation(obs: Any, instruction: str, cameras: Sequence[str], task: str) -> Observation:
+    """An RLBench observation -> the benchmark-neutral :class:`Observation`.
 
-    Returns:
-        ``rgb`` (1, ncam, 3, H, W) float in [0, 1], ``pcd`` (1, ncam, 3, H, W)
-        world xyz, ``gripper_history`` (1, nhist, 8) xyzw, ``instruction`` and
-        ``task`` as one-element lists.
+    ``rgb`` (ncam, 3, H, W) as RLBench gives it (uint8 or float in [0, 1]), ``pcd``
+    (ncam, 3, H, W) world xyz, ``pose`` (8,) xyzw.
     """
-    import torch
-
     rgbs, pcds = [], []
     for camera in cameras:
         rgb = getattr(obs, f"{camera}_rgb", None)
@@ -153,16 +148,23 @@ def observation_to_batch(
         rgb, pcd = np.asarray(rgb), np.asarray(pcd, dtype=np.float32)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or pcd.shape != rgb.shape:
             raise ValueError(f"{camera}: expected rgb and point cloud of shape (H, W, 3), got {rgb.shape} and {pcd.shape}")
-        scale = 255.0 if rgb.dtype == np.uint8 else 1.0
-        rgbs.append(torch.from_numpy(rgb.astype(np.float32) / scale).permute(2, 0, 1))
-        pcds.append(torch.from_numpy(pcd).permute(2, 0, 1))
-    return {
-        "rgb": torch.stack(rgbs)[None].clamp(0.0, 1.0),
-        "pcd": torch.stack(pcds)[None],
-        "instruction": [instruction],
-        "gripper_history": torch.from_numpy(history.array())[None],
-        "task": [task],
-    }
+        rgbs.append(rgb.transpose(2, 0, 1))
+        pcds.append(pcd.transpose(2, 0, 1))
+    return Observation(pose=_rlbench_pose(obs), instruction=instruction, task=task, rgb=np.stack(rgbs),
+                       pcd=np.stack(pcds))
+
+
+def observation_to_batch(
+    obs: Any, instruction: str, history: PoseHistory, cameras: Sequence[str], task: str
+) -> dict[str, Any]:
+    """An RLBench observation -> the canonical one-sample batch (:func:`observation_batch`).
+
+    Returns:
+        ``rgb`` (1, ncam, 3, H, W) float in [0, 1], ``pcd`` (1, ncam, 3, H, W)
+        world xyz, ``gripper_history`` (1, nhist, 8) xyzw, ``instruction`` and
+        ``task`` as one-element lists.
+    """
+    return observation_batch(rlbench_observation(obs, instruction, cameras, task), history.array())
 
 
 def keypose_to_rlbench_action(pose: np.ndarray, *, gripper_threshold: float = 0.5) -> np.ndarray:
@@ -183,29 +185,34 @@ class EpisodeOutcome:
 
 
 def run_episode(task_env: Any, predictor: Predictor, config: RLBenchEvalConfig, task: str, rng: random.Random, recoverable: tuple[type[BaseException], ...]) -> EpisodeOutcome:
-    """One test episode: reset, then predict and execute keyposes until success or a limit."""
+    """One test episode: reset, then predict and execute keyposes until success or a limit
+    (the shared loop of :mod:`patchalign.eval.runner`, one keypose per step)."""
     descriptions, obs = task_env.reset()
     descriptions = [d for d in descriptions if isinstance(d, str) and d.strip()]
     if not descriptions:
         raise ValueError(f"RLBench task {task} returned no instruction text on reset")
     instruction = rng.choice(descriptions)
-    reset_predictor(predictor)
-    history = PoseHistory(config.nhist, _rlbench_pose(obs))
-    for step in range(config.max_keyposes):
-        batch = observation_to_batch(obs, instruction, history, config.cameras, task)
-        keypose = checked_prediction(predictor, batch, horizon=1)[0]
+    policy = ClosedLoop(predictor, nhist=config.nhist, horizon=1, replan_every=1)
+    policy.reset()
+
+    def step(keypose: np.ndarray, images: bool) -> StepOutcome:
         action = keypose_to_rlbench_action(keypose, gripper_threshold=config.gripper_threshold)
         try:
-            obs, reward, terminate = task_env.step(action)
+            raw, reward, terminate = task_env.step(action)
         except recoverable as err:
-            logger.info("%s: keypose %d could not be executed (%s: %s); episode failed", task, step, type(err).__name__, err)
-            return EpisodeOutcome(False, step + 1, "planning_failure")
+            logger.info("%s: keypose %d could not be executed (%s: %s); episode failed", task, policy.predictions - 1,
+                        type(err).__name__, err)
+            return StepOutcome(None, done=True, reason="planning_failure")
         if reward >= 1.0:
-            return EpisodeOutcome(True, step + 1, "success")
+            return StepOutcome(None, success=True)
         if terminate:
-            return EpisodeOutcome(False, step + 1, "terminated")
-        history.push(_rlbench_pose(obs))
-    return EpisodeOutcome(False, config.max_keyposes, "max_keyposes")
+            return StepOutcome(None, done=True, reason="terminated")
+        return StepOutcome(rlbench_observation(raw, instruction, config.cameras, task))
+
+    first = rlbench_observation(obs, instruction, config.cameras, task)
+    result = run_closed_loop(policy, step, first, max_steps=config.max_keyposes)
+    reason = "max_keyposes" if result.reason == "max_steps" else result.reason
+    return EpisodeOutcome(result.success, result.steps, reason)
 
 
 def _seed_everything(seed: int) -> None:

@@ -22,6 +22,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
@@ -292,6 +293,49 @@ class PatchAlignPolicy(nn.Module):
         quaternion = rotation_6d_to_quaternion(rot, order="xyzw", degenerate="complete")
         openness = torch.sigmoid(openness_logit.float())
         return torch.cat([self._world_xyz(xyz, current), quaternion, openness], dim=-1)
+
+    # --- closed loop ----------------------------------------------------------------------
+    def reset(self, *, replan_every: int | None = None, steps_per_waypoint: int = 1, **predict_kwargs: Any) -> None:
+        """Start an episode of :meth:`select_action` (the LeRobot-style closed-loop face).
+
+        Args:
+            replan_every: poses of each plan executed before planning again (``None``: the whole
+                plan of ``horizon`` poses; Meta-World's evaluation uses half of it).
+            steps_per_waypoint: :meth:`select_action` calls per planned pose.
+            predict_kwargs: passed to :meth:`predict_action` (``sampler``, ``num_inference_steps``,
+                ``generator``).
+        """
+        import functools
+
+        from patchalign.policy.closed_loop import ClosedLoop
+
+        size = (self.config.image_size, self.config.image_size)
+        device = str(next(self.parameters()).device)
+        loop = ClosedLoop(functools.partial(self.predict_action, **predict_kwargs), nhist=self.config.num_history,
+                          horizon=self.config.horizon, replan_every=replan_every,
+                          steps_per_waypoint=steps_per_waypoint, device=device, image_size=size)
+        loop.reset()
+        self.__dict__["_closed_loop"] = loop  # a plain attribute: not a submodule, not in the state dict
+
+    @property
+    def needs_images(self) -> bool:
+        """Whether the next :meth:`select_action` plans and so reads the observation's images."""
+        loop = self.__dict__.get("_closed_loop")
+        return loop is None or loop.needs_images
+
+    def select_action(self, observation: Any) -> np.ndarray:
+        """The pose to execute now, ``(8,)`` float64 (xyz, quaternion xyzw, openness).
+
+        ``observation`` is a :class:`~patchalign.policy.closed_loop.Observation` (images of the
+        policy's cameras, the current gripper pose, the instruction). The policy keeps the gripper
+        history and a queue of planned poses, and plans again when the queue is empty. Call
+        :meth:`reset` at the start of every episode (the first call does it with the defaults).
+        """
+        loop = self.__dict__.get("_closed_loop")
+        if loop is None:
+            self.reset()
+            loop = self.__dict__["_closed_loop"]
+        return loop.select_action(observation)
 
     # --- checkpoints ----------------------------------------------------------------------
     def _frozen_state(self) -> dict[str, torch.Tensor]:

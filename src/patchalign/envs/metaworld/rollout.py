@@ -8,11 +8,12 @@ docs/contracts.md (``rgb`` float in [0, 1] ``(B, ncam, 3, H, W)``, ``pcd``
 poses (xyz, quaternion xyzw, openness) as a tensor or an array.
 
 Execution (method.md §5, trajectory mode: "predict L future poses ...
-executed step by step", here in receding horizon): every ``replan_every`` env
-steps the predictor is asked for a plan of ``horizon`` poses, and the
-:class:`~.controller.PositionController` tracks the plan's positions one by
-one, ``steps_per_waypoint`` env steps each. Only the frames the predictor
-sees are rendered (and, with videos, every frame).
+executed step by step", here in receding horizon) is the shared loop of
+:mod:`patchalign.eval.runner` with a :class:`~patchalign.policy.closed_loop.ClosedLoop`:
+every ``replan_every`` env steps the predictor is asked for a plan of ``horizon``
+poses, and the :class:`~.controller.PositionController` tracks the plan's
+positions one by one, ``steps_per_waypoint`` env steps each. Only the frames the
+predictor sees are rendered (and, with videos, every frame).
 
 An episode counts as a success at the first step where Meta-World reports
 ``info["success"]``; it then ends. Evaluation seeds come from
@@ -25,7 +26,6 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
-from collections import deque
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -34,13 +34,13 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from patchalign.envs.metaworld.controller import PositionController
-from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, PROPRIO_DIM, MetaWorldEnv
+from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
 from patchalign.envs.metaworld.seeds import episode_seed
 from patchalign.envs.metaworld.tasks import validate_task
+from patchalign.eval.runner import StepOutcome, run_closed_loop
+from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
 logger = logging.getLogger(__name__)
-
-Predictor = Callable[[dict[str, Any]], Any]
 
 
 @dataclass(frozen=True)
@@ -95,73 +95,6 @@ class EnvConfig:
             render_quality=self.render_quality,
             max_steps=max_steps,
         )
-
-
-# ------------------------------------------------------------------ batches
-def history_from_states(states: Sequence[np.ndarray], nhist: int) -> np.ndarray:
-    """The last ``nhist`` states, oldest first, padded by repeating the first state.
-
-    Args:
-        states: proprio states ``(8,)`` of the episode so far, oldest first.
-        nhist: window length.
-
-    Returns:
-        ``(nhist, 8)`` float32.
-    """
-    if not states:
-        raise ValueError("history_from_states needs at least one state")
-    window = list(states)[-nhist:]
-    window = [window[0]] * (nhist - len(window)) + window
-    return np.stack(window).astype(np.float32)
-
-
-def make_batch(obs: dict[str, np.ndarray], history: np.ndarray, instruction: str, task: str, device: str = "cpu") -> dict[str, Any]:
-    """A batch of one (B = 1) from an observation, in the layout of docs/contracts.md.
-
-    Args:
-        obs: observation with ``rgb (ncam, 3, H, W)`` uint8 and ``pcd (ncam, 3, H, W)``.
-        history: ``(nhist, 8)`` gripper states, current last.
-        instruction, task: the episode's instruction and task name.
-        device: torch device of the tensors.
-
-    Returns:
-        ``{"rgb": (1, ncam, 3, H, W) float32 in [0, 1], "pcd": (1, ncam, 3, H, W),
-        "instruction": [str], "gripper_history": (1, nhist, 8), "task": [str]}``.
-    """
-    import torch
-
-    return {
-        "rgb": (torch.from_numpy(obs["rgb"]).to(device=device, dtype=torch.float32) / 255.0).unsqueeze(0),
-        "pcd": torch.from_numpy(obs["pcd"]).to(device).unsqueeze(0),
-        "instruction": [instruction],
-        "gripper_history": torch.from_numpy(history).to(device).unsqueeze(0),
-        "task": [task],
-    }
-
-
-def plan_from_prediction(prediction: Any, horizon: int) -> np.ndarray:
-    """Check a predictor's output and return the plan of the one batch element.
-
-    Args:
-        prediction: ``(1, L, 8)`` tensor or array of absolute poses.
-        horizon: the expected L.
-
-    Returns:
-        ``(L, 8)`` float64.
-
-    Raises:
-        ValueError: for a wrong shape or non-finite values.
-    """
-    if hasattr(prediction, "detach"):
-        prediction = prediction.detach().cpu().numpy()
-    plan = np.asarray(prediction, dtype=np.float64)
-    if plan.shape != (1, horizon, PROPRIO_DIM):
-        raise ValueError(
-            f"the predictor must return (B=1, L={horizon}, 8) poses [xyz, quat xyzw, openness], got shape {plan.shape}"
-        )
-    if not np.isfinite(plan).all():
-        raise ValueError("the predictor returned non-finite poses")
-    return plan[0]
 
 
 # ------------------------------------------------------------------ episodes
@@ -235,48 +168,38 @@ def _run(
     controller: PositionController,
     record_video: bool,
 ) -> dict[str, Any]:
-    reset = getattr(predictor, "reset", None)
-    if callable(reset):
-        reset()
-    max_steps = min(config.max_steps, env.max_steps)
+    policy = ClosedLoop(predictor, nhist=config.nhist, horizon=config.horizon, replan_every=config.replan_every,
+                        steps_per_waypoint=config.steps_per_waypoint, device=config.device)
+    policy.reset()
     obs = env.reset(seed=seed)
     executed: list[np.ndarray] = []
     bind = getattr(predictor, "bind_episode", None)
     if callable(bind):
         # A privileged predictor (the closed-loop ceiling, .oracle) follows the episode itself.
         bind(env, executed)
-    states: deque[np.ndarray] = deque([obs["proprio"]], maxlen=config.nhist)
     frames = [obs["rgb"][0].transpose(1, 2, 0)] if record_video else []
-    steps, predictions, success_step = 0, 0, None
-    while steps < max_steps and success_step is None:
-        if "rgb" not in obs:
-            obs = env.observe()
-        batch = make_batch(obs, history_from_states(list(states), config.nhist), env.instruction, env.task, config.device)
-        plan = plan_from_prediction(predictor(batch), config.horizon)
-        predictions += 1
-        for i in range(config.replan_every):
-            target = plan[i // config.steps_per_waypoint]
-            action = controller(env.tcp_setpoint, target[:3], target[7])
-            # Render only what the predictor (next call) or the video will see.
-            render = record_video or i == config.replan_every - 1
-            obs, _, success, truncated = env.step(action, render=render)
-            executed.append(action)
-            steps += 1
-            states.append(obs["proprio"])
-            if record_video:
-                frames.append(obs["rgb"][0].transpose(1, 2, 0))
-            if success:
-                success_step = steps - 1
-                break
-            if truncated or steps >= max_steps:
-                break
+
+    def observation(raw: dict[str, np.ndarray]) -> Observation:
+        return Observation(pose=raw["proprio"], instruction=env.instruction, task=env.task,
+                           rgb=raw.get("rgb"), pcd=raw.get("pcd"))
+
+    def step(pose: np.ndarray, images: bool) -> StepOutcome:
+        action = controller(env.tcp_setpoint, pose[:3], pose[7])
+        # Render only what the predictor (next plan) or the video will see.
+        raw, _, success, truncated = env.step(action, render=record_video or images)
+        executed.append(action)
+        if record_video:
+            frames.append(raw["rgb"][0].transpose(1, 2, 0))
+        return StepOutcome(observation(raw), success=bool(success), done=bool(truncated), reason="truncated")
+
+    outcome = run_closed_loop(policy, step, observation(obs), max_steps=min(config.max_steps, env.max_steps))
     result: dict[str, Any] = {
         "task": env.task,
         "seed": int(seed),
-        "success": success_step is not None,
-        "steps": steps,
-        "success_step": success_step,
-        "predictions": predictions,
+        "success": outcome.success,
+        "steps": outcome.steps,
+        "success_step": outcome.steps - 1 if outcome.success else None,
+        "predictions": policy.predictions,
     }
     if record_video:
         result["frames"] = np.stack(frames)

@@ -1,0 +1,159 @@
+"""The policy's closed-loop face (ClosedLoop, PatchAlignPolicy.select_action) and the shared loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import make_batch, tiny_config
+from patchalign.data.sampler import history_window
+from patchalign.eval.runner import StepOutcome, run_closed_loop
+from patchalign.policy.closed_loop import ClosedLoop, Observation, observation_batch
+
+
+def _pose(x: float, openness: float = 1.0) -> np.ndarray:
+    return np.array([x, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, openness])
+
+
+def _obs(x: float, *, images: bool = True, size: int = 4) -> Observation:
+    rgb = np.full((1, 3, size, size), 255, np.uint8) if images else None
+    pcd = np.zeros((1, 3, size, size), np.float32) if images else None
+    return Observation(pose=_pose(x), instruction="push", task="t", rgb=rgb, pcd=pcd)
+
+
+class PlanRecorder:
+    """Returns plan k = poses at x = 100 k + i (i the waypoint) and records every batch."""
+
+    def __init__(self, horizon: int) -> None:
+        self.horizon, self.batches, self.resets = horizon, [], 0
+
+    def reset(self) -> None:
+        self.resets += 1
+
+    def __call__(self, batch):
+        k = len(self.batches)
+        self.batches.append(batch)
+        return np.stack([_pose(100.0 * k + i) for i in range(self.horizon)])[None]
+
+
+def test_the_queue_hands_out_each_plan_prefix_then_replans():
+    rec = PlanRecorder(horizon=4)
+    loop = ClosedLoop(rec, nhist=2, horizon=4, replan_every=3, steps_per_waypoint=2)
+    loop.reset()
+    xs, images = [], []
+    for step in range(9):
+        images.append(loop.needs_images)
+        xs.append(loop.select_action(_obs(float(step)))[0])
+    # waypoints 0, 0, 1 of each plan (3 steps, 2 per waypoint), a new plan every 3 steps
+    assert xs == [0, 0, 1, 100, 100, 101, 200, 200, 201]
+    assert images == [True, False, False] * 3
+    assert loop.predictions == 3 and rec.resets == 1
+
+
+def test_the_history_at_each_plan_is_the_training_samplers_window():
+    rec = PlanRecorder(horizon=2)
+    loop = ClosedLoop(rec, nhist=3, horizon=2, replan_every=2)
+    loop.reset()
+    states = np.stack([_pose(0.01 * t) for t in range(7)]).astype(np.float32)
+    for t in range(7):
+        loop.select_action(_obs(float(states[t, 0])))
+    for k, batch in enumerate(rec.batches):
+        t = 2 * k  # plans happen at steps 0, 2, 4, 6
+        np.testing.assert_array_equal(batch["gripper_history"][0].numpy(), history_window(states, t, 3))
+
+
+def test_reset_starts_a_new_episode():
+    rec = PlanRecorder(horizon=4)
+    loop = ClosedLoop(rec, nhist=2, horizon=4, replan_every=4)
+    loop.reset()
+    loop.select_action(_obs(5.0))
+    loop.reset()
+    assert loop.needs_images and loop.predictions == 0 and rec.resets == 2
+    loop.select_action(_obs(7.0))
+    history = rec.batches[-1]["gripper_history"][0].numpy()
+    assert (history[:, 0] == 7.0).all()  # nothing of the previous episode
+
+
+def test_a_plan_without_images_and_bad_predictions_are_refused():
+    loop = ClosedLoop(PlanRecorder(horizon=4), nhist=2, horizon=6)
+    loop.reset()
+    with pytest.raises(ValueError, match="no rgb/pcd"):
+        loop.select_action(_obs(0.0, images=False))
+    with pytest.raises(ValueError, match="returned L=4 poses, expected 6"):
+        loop.select_action(_obs(0.0))
+    with pytest.raises(ValueError, match="exceeds the plan's length"):
+        ClosedLoop(PlanRecorder(4), nhist=2, horizon=4, replan_every=5)
+    bad = ClosedLoop(lambda b: np.zeros((1, 2, 8)), nhist=2)
+    bad.reset()
+    with pytest.raises(ValueError, match="non-unit quaternions"):
+        bad.select_action(_obs(0.0))
+
+
+def test_observation_batch_scales_uint8_and_resizes():
+    rgb = np.arange(2 * 3 * 4 * 4, dtype=np.uint8).reshape(2, 3, 4, 4)
+    pcd = np.random.default_rng(0).normal(size=(2, 3, 4, 4)).astype(np.float32)
+    obs = Observation(pose=_pose(0.0), instruction="i", task="t", rgb=rgb, pcd=pcd)
+    batch = observation_batch(obs, np.zeros((3, 8), np.float32))
+    assert batch["rgb"].shape == (1, 2, 3, 4, 4) and batch["rgb"].dtype == torch.float32
+    np.testing.assert_allclose(batch["rgb"][0].numpy(), rgb / 255.0, rtol=1e-6)
+    np.testing.assert_array_equal(batch["pcd"][0].numpy(), pcd)
+    assert batch["instruction"] == ["i"] and batch["gripper_history"].shape == (1, 3, 8)
+    small = observation_batch(obs, np.zeros((3, 8), np.float32), image_size=(2, 2))
+    assert small["rgb"].shape == (1, 2, 3, 2, 2) and small["pcd"].shape == (1, 2, 3, 2, 2)
+    with pytest.raises(ValueError, match=r"\(ncam, 3, H, W\)"):
+        observation_batch(Observation(pose=_pose(0), instruction="i", task="t", rgb=rgb[0], pcd=pcd[0]),
+                          np.zeros((3, 8), np.float32))
+
+
+def test_the_shared_loop_stops_on_success_on_a_final_step_and_at_the_limit():
+    def policy():
+        loop = ClosedLoop(PlanRecorder(horizon=3), nhist=1, horizon=3)
+        loop.reset()
+        return loop
+
+    def step_until(n, outcome):
+        count = {"n": 0}
+
+        def step(pose, images):
+            count["n"] += 1
+            return outcome if count["n"] == n else StepOutcome(_obs(float(pose[0]), images=images))
+        return step
+
+    assert run_closed_loop(policy(), step_until(4, StepOutcome(None, success=True)), _obs(0.0), max_steps=10) \
+        .__dict__ == {"success": True, "steps": 4, "reason": "success"}
+    result = run_closed_loop(policy(), step_until(2, StepOutcome(None, done=True, reason="terminated")), _obs(0.0),
+                             max_steps=10)
+    assert (result.success, result.steps, result.reason) == (False, 2, "terminated")
+    result = run_closed_loop(policy(), step_until(99, None), _obs(0.0), max_steps=7)
+    assert (result.success, result.steps, result.reason) == (False, 7, "max_steps")
+    with pytest.raises(ValueError, match="must return the next observation"):
+        run_closed_loop(policy(), lambda pose, images: StepOutcome(None), _obs(0.0), max_steps=3)
+
+
+def test_patchalign_policy_select_action_is_its_plan_executed_in_receding_horizon(one_torch_thread):
+    from patchalign.policy.modeling import PatchAlignPolicy
+
+    cfg = tiny_config(horizon=4)
+    torch.manual_seed(0)
+    policy = PatchAlignPolicy(cfg).eval()
+    batch = make_batch(cfg, 1, seed=2, with_action=False)
+    # An episode's first plan sees the current pose repeated (the history is padded with it).
+    batch["gripper_history"][:] = batch["gripper_history"][:, -1:]
+    expected = policy.predict_action(batch, generator=torch.Generator().manual_seed(7))[0].double().numpy()
+    expected[:, 3:7] /= np.linalg.norm(expected[:, 3:7], axis=1, keepdims=True)
+    pose = batch["gripper_history"][0, -1].numpy()
+    obs = Observation(pose=pose, instruction=batch["instruction"][0], task="t", rgb=batch["rgb"][0].numpy(),
+                      pcd=batch["pcd"][0].numpy())
+
+    policy.reset(replan_every=3, generator=torch.Generator().manual_seed(7))
+    got = [policy.select_action(obs)]
+    assert not policy.needs_images
+    got += [policy.select_action(Observation(pose=pose, instruction=obs.instruction, task="t")) for _ in range(2)]
+    assert policy.needs_images
+    np.testing.assert_allclose(np.stack(got), expected[:3], atol=1e-5)
+    # images of another size are resized to the policy's
+    up = lambda a: a.repeat(2, axis=-1).repeat(2, axis=-2)  # noqa: E731
+    big = Observation(pose=pose, instruction="x", task="t", rgb=up(obs.rgb), pcd=up(obs.pcd))
+    assert policy.select_action(big).shape == (8,)
+    assert "_closed_loop" not in policy.state_dict()
