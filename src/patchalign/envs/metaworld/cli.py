@@ -19,7 +19,7 @@ import logging
 from typing import Any
 
 from patchalign.atomic import write_text_atomic
-from patchalign.envs.metaworld.defaults import ACTION_TARGETS, DEFAULT_ACTION_TARGET, DEFAULT_CAMERAS
+from patchalign.envs.metaworld.defaults import ACTION_TARGETS, DEFAULT_ACTION_TARGET, DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
 
 logger = logging.getLogger(__name__)
 
@@ -47,7 +47,7 @@ def register(subparsers: Any) -> None:
     mw.add_argument("--demos", type=int, default=10, help="successful demos per task (default 10)")
     mw.add_argument("--camera", default=None, help=f"one camera (default {','.join(DEFAULT_CAMERAS)})")
     mw.add_argument("--cameras", default=None, help="several cameras, comma-separated, e.g. corner2,topview")
-    mw.add_argument("--image-size", type=int, default=128, help="image height = width in pixels (default 128)")
+    mw.add_argument("--image-size", type=int, default=DEFAULT_IMAGE_SIZE, help=f"image height = width in pixels (default {DEFAULT_IMAGE_SIZE})")
     mw.add_argument("--out", required=True, help="episode store folder (created, or resumed)")
     mw.add_argument("--seed", type=int, default=0, help="base collection seed (default 0)")
     mw.add_argument(

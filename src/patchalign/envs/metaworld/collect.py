@@ -47,7 +47,7 @@ import numpy as np
 from patchalign.envs.metaworld.controller import openness_from_gripper_command
 from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
 from patchalign.envs.metaworld.seeds import EPISODES_PER_SPACE, episode_seed
-from patchalign.envs.metaworld.defaults import ACTION_TARGETS, DEFAULT_ACTION_TARGET, DEFAULT_CAMERAS
+from patchalign.envs.metaworld.defaults import ACTION_TARGETS, DEFAULT_ACTION_TARGET, DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
 from patchalign.envs.metaworld.tasks import DEFAULT_WORKSPACE, expert_policy, validate_task
 
 logger = logging.getLogger(__name__)
@@ -80,7 +80,7 @@ class CollectConfig:
     tasks: tuple[str, ...]
     demos: int = 10
     cameras: tuple[str, ...] = DEFAULT_CAMERAS
-    image_size: int = 128
+    image_size: int = DEFAULT_IMAGE_SIZE
     seed: int = 0
     max_attempts_per_demo: int = 5
     render_quality: str = "fast"

@@ -40,6 +40,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from patchalign.envs.metaworld.defaults import DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
 from patchalign.envs.metaworld._deps import import_metaworld
 from patchalign.envs.metaworld.tasks import CAMERA_PLACEMENTS, DEFAULT_WORKSPACE, instruction_for, validate_task
 from patchalign.envs.rendering import (
@@ -152,8 +153,8 @@ class MetaWorldEnv:
         task: str,
         *,
         seed: int = 0,
-        cameras: Sequence[str] = ("corner2",),
-        image_size: int | Sequence[int] = 128,
+        cameras: Sequence[str] = DEFAULT_CAMERAS,
+        image_size: int | Sequence[int] = DEFAULT_IMAGE_SIZE,
         render_quality: str = "fast",
         workspace: WorkspaceBounds | None = DEFAULT_WORKSPACE,
         upright: bool = True,

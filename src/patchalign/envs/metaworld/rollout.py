@@ -29,11 +29,12 @@ import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import numpy as np
 
 from patchalign.envs.metaworld.controller import PositionController
+from patchalign.envs.metaworld.defaults import DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
 from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
 from patchalign.envs.metaworld.seeds import episode_seed
 from patchalign.envs.metaworld.tasks import validate_task
@@ -82,8 +83,8 @@ class RolloutConfig:
 class EnvConfig:
     """How the evaluation env renders (the same fields as :class:`MetaWorldEnv`)."""
 
-    cameras: tuple[str, ...] = ("corner2",)
-    image_size: int | tuple[int, int] = 128
+    cameras: tuple[str, ...] = DEFAULT_CAMERAS
+    image_size: int | tuple[int, int] = DEFAULT_IMAGE_SIZE
     render_quality: str = "fast"
 
     def make(self, task: str, *, max_steps: int) -> MetaWorldEnv:
