@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import math
 import sys
 import time
@@ -46,16 +45,13 @@ METRICS = ("position_error_cm", "rotation_error_deg", "openness_accuracy")
 
 def checkpoint_folder(path: str | Path) -> Path:
     """A run folder, a training checkpoint or a ``save_pretrained`` folder -> the model folder."""
-    path = Path(path)
-    if (path / "model.safetensors").is_file() and (path / "config.json").is_file():
-        return path
-    return ckpt.resolve_checkpoint(path)
+    return ckpt.policy_folder(path)
 
 
 def validation_set(folder: Path, data: str | None, val_fraction: float | None,
                    split_seed: int | None) -> tuple[EpisodeDataset, dict[str, Any]]:
     """The checkpoint's validation samples (its trainer's split unless overridden)."""
-    meta = json.loads((folder / "config.json").read_text())
+    meta = ckpt.read_checkpoint_config(folder)
     if "train_config" not in meta and (data is None or val_fraction is None):
         raise ValueError(f"{folder} holds no train_config (not a training checkpoint): pass --data and --val-fraction")
     train = TrainConfig.from_dict(meta["train_config"]) if "train_config" in meta else TrainConfig(model=meta["config"])

@@ -77,8 +77,8 @@ def test_eval_keeps_each_benchmarks_protocol_episode_count_unless_told(monkeypat
         seen.append(getattr(config, field))
         return {"benchmark": benchmark, "checkpoint": checkpoint, "seeds": seeds, "tasks": {}, "meta": {}}
 
-    monkeypatch.setattr(cli, "checkpoint_folder", lambda path, best=False: tmp_path)
-    monkeypatch.setattr(cli, "_train_config", lambda folder: {"model": {"num_history": 3, "image_size": 64}, "data": {}})
+    monkeypatch.setattr(cli, "policy_folder", lambda path, best=False: tmp_path)
+    monkeypatch.setattr(cli, "train_config_of", lambda folder: {"model": {"num_history": 3, "image_size": 64}, "data": {}})
     monkeypatch.setattr(rlbench, "evaluate_rlbench", fake_evaluate)
     monkeypatch.setattr(calvin, "evaluate_calvin", fake_evaluate)
 

@@ -44,22 +44,9 @@ def _ensure_rendering() -> None:
         os.environ["MUJOCO_GL"] = "egl"
 
 
-def _train_variant(store: Path, run_dir: Path, fusion: str, minutes: float, seed: int, overrides: list[str],
-                   progress: bool = True) -> dict:
-    from patchalign.train.config import apply_overrides, load_preset
-    from patchalign.train.trainer import fit_once
-
-    config = apply_overrides(load_preset(PRESET), [
-        f"data.store={json.dumps(str(store))}", f"model.fusion={json.dumps(fusion)}",
-        f"time_budget_minutes={minutes}", f"seed={seed}", "num_threads=1",
-        f"progress={json.dumps(progress)}", *overrides,
-    ])
-    return fit_once(config, run_dir)
-
-
 def _evaluate(checkpoint: Path | None, tasks: list[str], episodes: int, seed: int, workers: int, videos: int,
               video_dir: Path | None) -> dict:
-    from patchalign.eval.cli import evaluate_metaworld
+    from patchalign.eval.metaworld import evaluate_metaworld
 
     return evaluate_metaworld(
         checkpoint, tasks=tasks, episodes=episodes, seeds=[seed], replan_every=None, workers=workers,
@@ -77,12 +64,13 @@ def probe_episode_seconds(out: Path, task: str, seed: int, overrides: list[str])
     import torch
 
     from patchalign.policy.modeling import PatchAlignPolicy
+    from patchalign.train.checkpoint import is_policy_folder
     from patchalign.train.config import apply_overrides, load_preset
 
     torch.set_num_threads(1)
     model = apply_overrides(load_preset(PRESET), ["model.fusion=\"patchalign\"", *overrides]).model
     folder = out / "probe_policy"
-    if not (folder / "model.safetensors").is_file():
+    if not is_policy_folder(folder):
         PatchAlignPolicy(model).save_pretrained(folder)
     tic = time.monotonic()
     _evaluate(folder, [task], 1, seed + 10_000, 1, 0, None)  # a seed the evaluations never use
@@ -108,11 +96,12 @@ def _variant_job(job: dict) -> dict:
     import torch
 
     from patchalign.eval.report import write_report
+    from patchalign.train.variant import train_variant
 
     torch.set_num_threads(1)
     run_dir = Path(job["run_dir"])
-    summary = _train_variant(Path(job["store"]), run_dir, job["fusion"], job["minutes"], job["seed"],
-                             job["overrides"], progress=job["progress"])
+    summary = train_variant(PRESET, Path(job["store"]), run_dir, job["fusion"], job["seed"], minutes=job["minutes"],
+                            overrides=["num_threads=1", *job["overrides"]], progress=job["progress"])
     if summary.get("stopped_by") == "signal":
         # An unfinished checkpoint must not be evaluated: its results would be reused as final.
         return {"fusion": job["fusion"], "interrupted": True}

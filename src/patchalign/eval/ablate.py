@@ -33,6 +33,7 @@ from typing import Any
 
 from patchalign.atomic import write_json_atomic
 from patchalign.eval.report import population_std
+from patchalign.train.variant import train_variant
 
 log = logging.getLogger(__name__)
 
@@ -47,21 +48,6 @@ PAPER_RLBENCH_MEANS = {"baseline": 78.4, "patch_grid": 85.3, "global_token": 78.
                        "patchalign": 88.7}
 
 
-def train_run(preset: str, store: Path, run_dir: Path, fusion: str, seed: int, *, minutes: float,
-              max_steps: int | None, overrides: list[str]) -> dict[str, Any]:
-    """Train one (variant, seed); resumes an interrupted run, skips a finished one."""
-    from patchalign.train.config import apply_overrides, load_preset
-    from patchalign.train.trainer import fit_once
-
-    sets = [f"data.store={json.dumps(str(store))}", f"model.fusion={json.dumps(fusion)}", f"seed={seed}",
-            "progress=false", *overrides]
-    if minutes:
-        sets.append(f"time_budget_minutes={minutes}")
-    if max_steps:
-        sets.append(f"max_steps={max_steps}")
-    return fit_once(apply_overrides(load_preset(preset), sets), run_dir)
-
-
 def evaluate_offline(checkpoint: Path, *, seed: int, success_cm: float, max_samples: int = 64) -> dict[str, Any]:
     """Proxy success on the held-out episodes of the store a checkpoint was trained on."""
     import numpy as np
@@ -69,12 +55,12 @@ def evaluate_offline(checkpoint: Path, *, seed: int, success_cm: float, max_samp
 
     from patchalign.data import EpisodeDataset, EpisodeStore, collate_samples, split_episodes
     from patchalign.policy.modeling import PatchAlignPolicy
+    from patchalign.train.checkpoint import read_checkpoint_config
     from patchalign.train.config import TrainConfig
     from patchalign.train.feature_cache import sampler_config_for
     from patchalign.train.trainer import position_rotation_openness_errors
 
-    meta = json.loads((checkpoint / "config.json").read_text())
-    config = TrainConfig.from_dict(meta["train_config"])
+    config = TrainConfig.from_dict(read_checkpoint_config(checkpoint)["train_config"])
     store = EpisodeStore.open(config.data.store)
     _, val_ids = split_episodes(store, config.data.val_fraction or 0.25, config.data.split_seed)
     dataset = EpisodeDataset(store, sampler_config_for(config), val_ids)
@@ -246,8 +232,8 @@ def run_ablation(args: argparse.Namespace) -> int:
         for seed in seeds:
             run_dir = out / variant / f"seed{seed}"
             run_dirs.setdefault(variant, {})[seed] = run_dir
-            summary = train_run(args.preset, store, run_dir, variant, seed, minutes=args.budget_minutes,
-                                max_steps=args.max_steps, overrides=args.set or [])
+            summary = train_variant(args.preset, store, run_dir, variant, seed, minutes=args.budget_minutes,
+                                    max_steps=args.max_steps, overrides=args.set or [])
             if summary.get("stopped_by") == "signal":
                 # An interrupted run must not be evaluated: its results would be reused as final.
                 log.warning("interrupted while training %s seed %d at step %s; rerun the same command to "
@@ -259,7 +245,7 @@ def run_ablation(args: argparse.Namespace) -> int:
                 continue
             checkpoint = (run_dir / "checkpoints" / "last").resolve()
             if args.benchmark == "metaworld":
-                from patchalign.eval.cli import evaluate_metaworld
+                from patchalign.eval.metaworld import evaluate_metaworld
 
                 result = evaluate_metaworld(checkpoint, tasks=tasks, episodes=args.episodes, seeds=[seed],
                                             replan_every=None, workers=args.workers, videos=0, video_dir=None,
@@ -292,7 +278,9 @@ def register(subparsers) -> None:
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--benchmark", choices=("metaworld", "offline"), default="metaworld")
     p.add_argument("--tasks", help="comma-separated tasks (Meta-World)")
-    p.add_argument("--variants", default="patchalign,baseline,patch_grid,global_token,global_injection")
+    from patchalign.policy.configuration import FUSION_VARIANTS
+
+    p.add_argument("--variants", default=",".join(FUSION_VARIANTS), help="comma-separated fusions (default: all)")
     p.add_argument("--seeds", default="0")
     p.add_argument("--budget-minutes", type=float, default=0.0, help="training minutes per (variant, seed)")
     p.add_argument("--max-steps", type=int, help="training steps per (variant, seed)")

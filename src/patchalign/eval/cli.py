@@ -16,183 +16,15 @@ for every benchmark). The checkpoint may be a run folder (its ``checkpoints/last
 from __future__ import annotations
 
 import argparse
-import functools
-import json
 import logging
-import time
 from pathlib import Path
 from typing import Any
 
+from patchalign.eval.metaworld import METAWORLD_EPISODES, evaluate_metaworld
+from patchalign.eval.predictors import CheckpointPredictor
+from patchalign.train.checkpoint import policy_folder, train_config_of
+
 log = logging.getLogger(__name__)
-
-# 3D Diffusion Policy's Meta-World protocol: 20 test episodes per task and seed.
-METAWORLD_EPISODES = 20
-
-
-class CheckpointPredictor:
-    """Picklable ``batch -> (B, L, 8)`` predictor that loads a checkpoint on first use.
-
-    Each evaluation worker process builds its own copy (the policy is never pickled).
-    """
-
-    def __init__(self, checkpoint: str, *, device: str = "cpu", sampler: str | None = None,
-                 num_inference_steps: int | None = None, precision: str = "fp32", seed: int = 0,
-                 compile_policy: bool = False):
-        self.checkpoint = str(checkpoint)
-        self.device = device
-        self.compile_policy = compile_policy
-        self.overrides = {k: v for k, v in (("sampler", sampler), ("num_inference_steps", num_inference_steps))
-                          if v is not None}
-        self.precision = precision
-        self.seed = seed
-        self._policy = None
-        self._generator = None
-
-    @property
-    def policy(self):
-        if self._policy is None:
-            from patchalign.policy.modeling import PatchAlignPolicy
-
-            self._policy = PatchAlignPolicy.from_pretrained(self.checkpoint, map_location=self.device,
-                                                            **self.overrides).eval()
-            if self.compile_policy:
-                # Inductor's modules load with the policy; the compilation runs on the first call.
-                import torch._inductor.compile_fx  # noqa: F401
-
-                self._policy.compile_parts()
-            import torch
-
-            self._generator = torch.Generator(device=self.device).manual_seed(self.seed)
-        return self._policy
-
-    def __call__(self, batch: dict[str, Any]):
-        import contextlib
-
-        import torch
-
-        policy = self.policy
-        autocast = (torch.autocast(device_type=torch.device(self.device).type, dtype=torch.bfloat16)
-                    if self.precision == "bf16" else contextlib.nullcontext())
-        with autocast:
-            return policy.predict_action(batch, generator=self._generator).float()
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_policy": None, "_generator": None}
-
-
-def _loaded(predictor: "CheckpointPredictor") -> "CheckpointPredictor":
-    """A picklable factory: ``functools.partial(_loaded, predictor)()`` is the predictor, with its
-    policy already loaded (each rollout worker loads its own copy once, before its episodes).
-    The GL import order is the env factories' job (:mod:`patchalign.envs.gl_order`).
-    """
-    predictor.policy  # noqa: B018 - loads the checkpoint (and its imports) now
-    return predictor
-
-
-def checkpoint_folder(path: str, *, best: bool = False) -> Path:
-    from patchalign.train.checkpoint import checkpoints_dir, resolve_checkpoint
-
-    if best:
-        candidate = checkpoints_dir(Path(path)) / "best"
-        if candidate.exists():
-            return candidate.resolve()
-        log.warning("%s has no checkpoints/best; using the last checkpoint", path)
-    folder = Path(path)
-    if (folder / "config.json").is_file() and (folder / "model.safetensors").is_file():
-        return folder.resolve()  # a saved policy (save_pretrained) or a checkpoint folder
-    return resolve_checkpoint(path)
-
-
-def _train_config(folder: Path) -> dict[str, Any]:
-    meta = json.loads((folder / "config.json").read_text())
-    return meta.get("train_config") or {"model": meta["config"], "data": {}}
-
-
-def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: int, seeds: list[int],
-                       replan_every: int | None, workers: int, videos: int, video_dir: Path | None,
-                       video_format: str, device: str, precision: str, sampler: str | None,
-                       num_inference_steps: int | None, progress: bool = True,
-                       max_steps: int | None = None, compile_policy: bool = False,
-                       oracle_config: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Success of a checkpoint on Meta-World tasks; results in the report format.
-
-    With ``checkpoint=None`` and ``oracle_config`` (a train config dict, e.g. a preset's), the
-    closed-loop ceiling is evaluated instead: :class:`~patchalign.envs.metaworld.oracle.ExpertOracle`
-    returning that config's training target, through the same rollout and report.
-    """
-    from patchalign.envs.metaworld.rollout import EnvConfig, evaluate_task
-    from patchalign.envs.metaworld.tasks import validate_task
-
-    for task in tasks:
-        validate_task(task)
-    if (checkpoint is None) == (oracle_config is None):
-        raise ValueError("evaluate_metaworld needs exactly one of checkpoint and oracle_config")
-    cfg = _train_config(checkpoint) if checkpoint is not None else oracle_config
-    model = cfg["model"]
-    cameras = tuple(cfg.get("data", {}).get("cameras") or ("corner2",))
-    horizon = int(model["horizon"])
-    replan = replan_every or max(1, horizon // 2)
-    env_config = EnvConfig(cameras=cameras, image_size=int(model["image_size"]))
-    from patchalign.envs.metaworld.controller import controller_for_target
-
-    target = _oracle_target(cfg) if oracle_config is not None else cfg.get("data", {}).get("trajectory_target", "measured")
-    controller = controller_for_target(target)
-    meta: dict[str, Any] = {"horizon": horizon, "replan_every": replan, "cameras": list(cameras),
-                            "trajectory_target": target, "gripper": controller.gripper}
-    if oracle_config is None:
-        meta.update(fusion=model["fusion"], backbone_weights=model["backbone_weights"])
-    else:
-        meta.update(predictor="oracle")
-    results: dict[str, Any] = {"benchmark": "metaworld", "checkpoint": str(checkpoint) if checkpoint else "oracle",
-                               "seeds": seeds, "tasks": {}, "meta": meta}
-    started = time.monotonic()
-    for task in tasks:
-        rates, details = [], []
-        for seed in seeds:
-            if oracle_config is None:
-                factory = functools.partial(_loaded, CheckpointPredictor(
-                    str(checkpoint), device=device, precision=precision, sampler=sampler,
-                    num_inference_steps=num_inference_steps, seed=seed, compile_policy=compile_policy))
-            else:
-                from patchalign.envs.metaworld.oracle import ExpertOracle
-
-                factory = functools.partial(ExpertOracle, horizon=horizon, target=target)
-            out = evaluate_task(
-                factory, task, episodes=episodes, seed=seed,
-                nhist=int(model["num_history"]), horizon=horizon, replan_every=replan, workers=workers,
-                videos=videos if seed == seeds[0] else 0, video_dir=video_dir, video_format=video_format,
-                env_config=env_config, device=device, progress=progress, controller=controller,
-                **({"max_steps": max_steps} if max_steps else {}),
-            )
-            if oracle_config is not None:
-                # The ceiling cannot beat the expert it rolls forward: its own success on the
-                # same episodes (render-free, ~1 ms a step) says which failures are the expert's.
-                out["expert_successes"] = _expert_successes(task, out["seeds"], max_steps)
-            rates.append(float(out["success_rate"]))
-            details.append(out)
-        results["tasks"][task] = {"successes": rates, "episodes": episodes, "runs": details}
-        log.info("%s: success %s", task, rates)
-    results["meta"]["wall_seconds"] = round(time.monotonic() - started, 1)
-    return results
-
-
-def _expert_successes(task: str, seeds: list[int], max_steps: int | None) -> int:
-    from patchalign.envs.metaworld.collect import expert_success_step
-    from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
-    from patchalign.envs.metaworld.tasks import expert_policy
-
-    expert = expert_policy(task)
-    with MetaWorldEnv(task, render=False, max_steps=max_steps or MAX_EPISODE_STEPS) as env:
-        return sum(expert_success_step(env, expert, seed) is not None for seed in seeds)
-
-
-def _oracle_target(cfg: dict[str, Any]) -> str:
-    """The trajectory target rule of a train config dict (what the oracle must return)."""
-    data = cfg.get("data", {})
-    if data.get("mode", "keypose") != "trajectory" or data.get("trajectory_to_keyframe"):
-        raise ValueError("the Meta-World oracle evaluates trajectory-mode targets (data.mode='trajectory', "
-                         "without trajectory_to_keyframe)")
-    return data.get("trajectory_target", "measured")
 
 
 def _oracle_train_config(args: argparse.Namespace) -> dict[str, Any]:
@@ -235,7 +67,7 @@ def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path, tasks: list[str
     )
 
     validate_dataset_dir(args.dataset_dir)  # before minutes of CALVIN's sequence search
-    cfg = _train_config(folder)
+    cfg = train_config_of(folder)
     model = cfg["model"]
     chains = args.calvin_protocol == "chains"
     trials = {"trials_per_task": args.episodes} if args.episodes and not chains else {}
@@ -278,7 +110,7 @@ def run_eval(args: argparse.Namespace) -> int:
     else:
         if not args.checkpoint:
             raise SystemExit("--checkpoint is required (or --oracle for the closed-loop ceiling)")
-        folder = checkpoint_folder(args.checkpoint, best=args.best)
+        folder = policy_folder(args.checkpoint, best=args.best)
         out = Path(args.out or (folder / f"eval_{args.benchmark}"))
     if args.benchmark == "metaworld":
         from patchalign.envs.metaworld.tasks import parse_task_list
@@ -297,7 +129,7 @@ def run_eval(args: argparse.Namespace) -> int:
     elif args.benchmark == "rlbench":
         from patchalign.eval.rlbench import RLBenchEvalConfig, evaluate_rlbench
 
-        model = _train_config(folder)["model"]
+        model = train_config_of(folder)["model"]
         # Each benchmark's config owns its protocol's episode count (25 for RLBench and CALVIN).
         episodes = {"episodes_per_task": args.episodes} if args.episodes else {}
         config = RLBenchEvalConfig(**({"tasks": tuple(tasks)} if tasks else {}), **episodes,

@@ -39,7 +39,9 @@ def step_checkpoints(run_dir: Path, steps: list[int] | None) -> dict[int, Path]:
 
 
 def run_label(run_dir: Path) -> str:
-    config = json.loads((run_dir / "train_config.json").read_text())
+    from patchalign.train.checkpoint import run_train_config
+
+    config = run_train_config(run_dir)
     return f"{config['model']['fusion']} (seed {config.get('seed', 0)})"
 
 
@@ -51,7 +53,7 @@ def mean_success(results: dict[str, Any]) -> float:
 
 def run_curve(args: argparse.Namespace) -> int:
     from patchalign.eval.ablate import validation_curves
-    from patchalign.eval.cli import evaluate_metaworld
+    from patchalign.eval.metaworld import evaluate_metaworld
     from patchalign.eval.report import write_report
 
     runs = [Path(r) for r in args.runs.split(",") if r]

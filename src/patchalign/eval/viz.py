@@ -26,7 +26,6 @@ Colours are a fixed function of the id (:func:`id_colours`): a region id has the
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import os
@@ -364,19 +363,6 @@ class PolicySource:
     trained_cameras: list[str] | None = None
 
 
-def _checkpoint_folder(path: Path) -> Path:
-    """A ``from_pretrained`` folder, a step checkpoint or a run folder -> the weights folder."""
-    from patchalign.policy.modeling import CONFIG_NAME, WEIGHTS_NAME
-
-    if (path / CONFIG_NAME).is_file() and (path / WEIGHTS_NAME).is_file():
-        return path
-    if not path.exists():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    from patchalign.train.checkpoint import resolve_checkpoint
-
-    return resolve_checkpoint(path)
-
-
 def load_policy(
     *, checkpoint: str | os.PathLike | None = None, preset: str | None = None, backbone_weights: str | None = None
 ) -> PolicySource:
@@ -392,10 +378,12 @@ def load_policy(
     if checkpoint is not None and preset is not None:
         raise ValueError("give --checkpoint or --preset, not both")
     if checkpoint is not None:
-        folder = _checkpoint_folder(Path(checkpoint))
+        from patchalign.train.checkpoint import policy_folder, read_checkpoint_config
+
+        folder = policy_folder(checkpoint)
         overrides = {"backbone_weights": backbone_weights} if backbone_weights else {}
         policy = PatchAlignPolicy.from_pretrained(folder, **overrides).eval()
-        meta = json.loads((folder / "config.json").read_text())
+        meta = read_checkpoint_config(folder)
         cameras = (meta.get("train_config") or {}).get("data", {}).get("cameras")
         step = meta.get("step")
         what = f"checkpoint {folder.name}" + (f" (step {step})" if step is not None else "")

@@ -15,6 +15,10 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+# A saved policy folder (save_pretrained, and every training checkpoint) holds these two files.
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+
 FUSION_VARIANTS = ("patchalign", "baseline", "patch_grid", "global_token", "global_injection")
 """The one switch between PatchAlign and its ablations (paper Table III):
 

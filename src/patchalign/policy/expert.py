@@ -177,7 +177,6 @@ class ActionExpert(nn.Module):
             tokens = layer(tokens, context=lang, key_valid=language_valid)
         scene_rotary = self.rotary(scene.xyz)
 
-        b = tokens.shape[0]
         hist = self.history_queries.unsqueeze(0) + self.history_in(history_pose.to(tokens.dtype))
         hist_rotary = self.rotary(history_pose[..., :3])
         for layer in self.history_layers:

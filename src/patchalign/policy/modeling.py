@@ -35,14 +35,12 @@ from patchalign.encoders.vision import VisionEncoder
 from patchalign.fusion import SceneFusion, SceneTokens, patch_positions
 from patchalign.geometry import matrix_to_rotation_6d, quaternion_to_matrix, rotation_6d_to_quaternion
 from patchalign.policy.batch import validate_batch
-from patchalign.policy.configuration import PolicyConfig
+from patchalign.policy.configuration import CONFIG_NAME, WEIGHTS_NAME, PolicyConfig
 from patchalign.policy.diffusion import TrajectoryDiffusion
 from patchalign.policy.expert import ActionExpert, ExpertContext
 
 log = logging.getLogger(__name__)
 
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
 FORMAT = "patchalign-policy"
 FORMAT_VERSION = 1
 # Frozen sub-modules: never trained, saved only by reference unless asked (or random + asked).

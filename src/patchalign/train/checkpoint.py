@@ -19,15 +19,19 @@ when ``last`` is missing. A checkpoint folder is also a valid
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import uuid
 from pathlib import Path
 from typing import Any
 
-import torch
+from patchalign.policy.configuration import CONFIG_NAME, WEIGHTS_NAME
+
+log = logging.getLogger(__name__)
 
 STATE_NAME = "training_state.pt"
+RUN_CONFIG_NAME = "train_config.json"
 STEP_DIGITS = 8
 
 
@@ -65,7 +69,7 @@ def write_checkpoint(
     """Write the checkpoint of ``step`` and update the pointers.
 
     Args:
-        save_model: ``callable(folder)`` writing config.json + model.safetensors into folder.
+        save_model: ``callable(folder)`` writing CONFIG_NAME + WEIGHTS_NAME into folder.
         train_config: the full resolved training configuration (stored in config.json).
         state: the training state (torch-serialisable).
         mark_best: point ``best`` at this checkpoint.
@@ -80,10 +84,12 @@ def write_checkpoint(
     tmp.mkdir()
     try:
         save_model(tmp)
-        meta = json.loads((tmp / "config.json").read_text())
+        meta = json.loads((tmp / CONFIG_NAME).read_text())
         meta["train_config"] = train_config
         meta["step"] = step
-        (tmp / "config.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
+        (tmp / CONFIG_NAME).write_text(json.dumps(meta, indent=2, sort_keys=True))
+        import torch
+
         torch.save(state, tmp / STATE_NAME)
         _fsync_tree(tmp)
     except BaseException:
@@ -144,10 +150,62 @@ def resolve_checkpoint(path: str | os.PathLike) -> Path:
     )
 
 
-def read_checkpoint_config(folder: Path) -> dict[str, Any]:
-    return json.loads((Path(folder) / "config.json").read_text())
+def is_policy_folder(path: str | os.PathLike) -> bool:
+    """Whether ``path`` holds a saved policy (``save_pretrained`` or a step checkpoint)."""
+    path = Path(path)
+    return (path / CONFIG_NAME).is_file() and (path / WEIGHTS_NAME).is_file()
 
 
-def load_training_state(folder: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+def policy_folder(path: str | os.PathLike, *, best: bool = False) -> Path:
+    """The folder with the weights to load, from any of the three things users pass around.
+
+    Args:
+        path: a ``save_pretrained`` folder, a step checkpoint folder, or a run folder (its
+            ``checkpoints/last``, or the newest complete step when ``last`` is missing).
+        best: for a run folder, its ``checkpoints/best`` (falls back to ``last`` with a warning).
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist or holds none of these.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    if best:
+        candidate = checkpoints_dir(path) / "best"
+        if is_policy_folder(candidate):
+            return candidate.resolve()
+        log.warning("%s has no checkpoints/best; using the last checkpoint", path)
+    if is_policy_folder(path) and not path.name.startswith(".tmp-"):
+        return path.resolve()
+    return resolve_checkpoint(path)
+
+
+def read_checkpoint_config(folder: str | os.PathLike) -> dict[str, Any]:
+    """The metadata of a policy folder (its ``config.json``): ``config`` (the policy's), and
+    for a training checkpoint ``train_config`` and ``step``."""
+    path = Path(folder) / CONFIG_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"{folder} has no {CONFIG_NAME}: not a saved policy or checkpoint")
+    return json.loads(path.read_text())
+
+
+def train_config_of(folder: str | os.PathLike) -> dict[str, Any]:
+    """The training configuration (as a dict) of a policy folder; a ``save_pretrained`` folder
+    has only the policy's: ``{"model": config, "data": {}}``."""
+    meta = read_checkpoint_config(folder)
+    return meta.get("train_config") or {"model": meta["config"], "data": {}}
+
+
+def run_train_config(run_dir: str | os.PathLike) -> dict[str, Any]:
+    """The ``train_config.json`` a run folder starts with."""
+    path = Path(run_dir) / RUN_CONFIG_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir} has no {RUN_CONFIG_NAME}: not a training run folder")
+    return json.loads(path.read_text())
+
+
+def load_training_state(folder: Path, map_location: Any = "cpu") -> dict[str, Any]:
+    import torch
+
     # The state holds optimizer tensors, numpy RNG state and python ints: our own file.
     return torch.load(Path(folder) / STATE_NAME, map_location=map_location, weights_only=False)

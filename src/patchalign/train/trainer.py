@@ -51,6 +51,7 @@ from patchalign.atomic import write_json_atomic
 from patchalign.data import EpisodeDataset, EpisodeStore, EpochSampler, collate_samples, split_episodes
 from patchalign.train.feature_cache import sampler_config_for
 from patchalign.data.augment import rescale_rgb_pcd
+from patchalign.policy.configuration import WEIGHTS_NAME
 from patchalign.policy.modeling import PatchAlignPolicy
 from patchalign.train import checkpoint as ckpt
 from patchalign.train.config import OptimConfig, TrainConfig
@@ -358,7 +359,7 @@ class Trainer:
         metrics = MetricLogger(self.out_dir, cfg, enabled=self.is_main)
         if self.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            cfg.save(self.out_dir / "train_config.json")
+            cfg.save(self.out_dir / ckpt.RUN_CONFIG_NAME)
         self.order.load_state_dict(self.order.state_after(self.samples_consumed // self.world_size))
         batches = self._batches()
         global_batch = cfg.optim.batch_size * self.world_size * cfg.optim.grad_accumulation
@@ -541,7 +542,7 @@ class Trainer:
     def _load_state(self, folder: Path) -> None:
         from safetensors.torch import load_file
 
-        weights = load_file(str(folder / "model.safetensors"), device=str(self.device))
+        weights = load_file(str(folder / WEIGHTS_NAME), device=str(self.device))
         missing, unexpected = self.policy.load_state_dict(weights, strict=False)
         missing = [k for k in missing if not k.startswith(("vision.backbone.", "language."))]
         if missing or unexpected:

@@ -1,0 +1,131 @@
+"""Meta-World evaluation of a checkpoint or of the closed-loop ceiling, in the report format.
+
+The rollout itself is :mod:`patchalign.envs.metaworld.rollout` (the shared loop of
+:mod:`patchalign.eval.runner`); this module chooses the predictor, the controller and the
+views from the checkpoint's training configuration and gathers the per-task results.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from patchalign.eval.predictors import CheckpointPredictor, preloaded
+from patchalign.train.checkpoint import train_config_of
+
+log = logging.getLogger(__name__)
+
+# 3D Diffusion Policy's Meta-World protocol: 20 test episodes per task and seed.
+METAWORLD_EPISODES = 20
+
+
+def trained_cameras(train_config: dict[str, Any]) -> tuple[str, ...]:
+    """The cameras a policy was trained on, in order: ``data.cameras``, or, where that is
+    ``None`` ("every camera of the store"), the training store's.
+
+    Raises:
+        ValueError: ``data.cameras`` is None and the store is not on this machine (evaluating
+            with a guessed view would be a silent wrong answer).
+    """
+    data = train_config.get("data", {})
+    if data.get("cameras"):
+        return tuple(data["cameras"])
+    store = data.get("store")
+    if store and Path(store).exists():
+        from patchalign.data import EpisodeStore
+
+        opened = EpisodeStore.open(store)
+        if len(opened):
+            return tuple(opened.episode_meta(0).cameras)
+    raise ValueError(f"the policy was trained on every camera of its store ({store!r}), which is not here: "
+                     "cannot tell which Meta-World views to render; set data.cameras in its config")
+
+
+def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: int, seeds: list[int],
+                       replan_every: int | None, workers: int, videos: int, video_dir: Path | None,
+                       video_format: str, device: str, precision: str, sampler: str | None,
+                       num_inference_steps: int | None, progress: bool = True,
+                       max_steps: int | None = None, compile_policy: bool = False,
+                       oracle_config: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Success of a checkpoint on Meta-World tasks; results in the report format.
+
+    With ``checkpoint=None`` and ``oracle_config`` (a train config dict, e.g. a preset's), the
+    closed-loop ceiling is evaluated instead: :class:`~patchalign.envs.metaworld.oracle.ExpertOracle`
+    returning that config's training target, through the same rollout and report.
+    """
+    from patchalign.envs.metaworld.rollout import EnvConfig, evaluate_task
+    from patchalign.envs.metaworld.tasks import validate_task
+
+    for task in tasks:
+        validate_task(task)
+    if (checkpoint is None) == (oracle_config is None):
+        raise ValueError("evaluate_metaworld needs exactly one of checkpoint and oracle_config")
+    cfg = train_config_of(checkpoint) if checkpoint is not None else oracle_config
+    model = cfg["model"]
+    cameras = trained_cameras(cfg)
+    horizon = int(model["horizon"])
+    replan = replan_every or max(1, horizon // 2)
+    env_config = EnvConfig(cameras=cameras, image_size=int(model["image_size"]))
+    from patchalign.envs.metaworld.controller import controller_for_target
+
+    target = _oracle_target(cfg) if oracle_config is not None else cfg.get("data", {}).get("trajectory_target", "measured")
+    controller = controller_for_target(target)
+    meta: dict[str, Any] = {"horizon": horizon, "replan_every": replan, "cameras": list(cameras),
+                            "trajectory_target": target, "gripper": controller.gripper}
+    if oracle_config is None:
+        meta.update(fusion=model["fusion"], backbone_weights=model["backbone_weights"])
+    else:
+        meta.update(predictor="oracle")
+    results: dict[str, Any] = {"benchmark": "metaworld", "checkpoint": str(checkpoint) if checkpoint else "oracle",
+                               "seeds": seeds, "tasks": {}, "meta": meta}
+    started = time.monotonic()
+    for task in tasks:
+        rates, details = [], []
+        for seed in seeds:
+            if oracle_config is None:
+                factory = functools.partial(preloaded, CheckpointPredictor(
+                    str(checkpoint), device=device, precision=precision, sampler=sampler,
+                    num_inference_steps=num_inference_steps, seed=seed, compile_policy=compile_policy))
+            else:
+                from patchalign.envs.metaworld.oracle import ExpertOracle
+
+                factory = functools.partial(ExpertOracle, horizon=horizon, target=target)
+            out = evaluate_task(
+                factory, task, episodes=episodes, seed=seed,
+                nhist=int(model["num_history"]), horizon=horizon, replan_every=replan, workers=workers,
+                videos=videos if seed == seeds[0] else 0, video_dir=video_dir, video_format=video_format,
+                env_config=env_config, device=device, progress=progress, controller=controller,
+                **({"max_steps": max_steps} if max_steps else {}),
+            )
+            if oracle_config is not None:
+                # The ceiling cannot beat the expert it rolls forward: its own success on the
+                # same episodes (render-free, ~1 ms a step) says which failures are the expert's.
+                out["expert_successes"] = _expert_successes(task, out["seeds"], max_steps)
+            rates.append(float(out["success_rate"]))
+            details.append(out)
+        results["tasks"][task] = {"successes": rates, "episodes": episodes, "runs": details}
+        log.info("%s: success %s", task, rates)
+    results["meta"]["wall_seconds"] = round(time.monotonic() - started, 1)
+    return results
+
+
+def _expert_successes(task: str, seeds: list[int], max_steps: int | None) -> int:
+    from patchalign.envs.metaworld.collect import expert_success_step
+    from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
+    from patchalign.envs.metaworld.tasks import expert_policy
+
+    expert = expert_policy(task)
+    with MetaWorldEnv(task, render=False, max_steps=max_steps or MAX_EPISODE_STEPS) as env:
+        return sum(expert_success_step(env, expert, seed) is not None for seed in seeds)
+
+
+def _oracle_target(cfg: dict[str, Any]) -> str:
+    """The trajectory target rule of a train config dict (what the oracle must return)."""
+    data = cfg.get("data", {})
+    if data.get("mode", "keypose") != "trajectory" or data.get("trajectory_to_keyframe"):
+        raise ValueError("the Meta-World oracle evaluates trajectory-mode targets (data.mode='trajectory', "
+                         "without trajectory_to_keyframe)")
+    return data.get("trajectory_target", "measured")
