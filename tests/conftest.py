@@ -14,7 +14,7 @@ if not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 torch.set_num_threads(min(2, torch.get_num_threads()))
 
-from patchalign.policy.configuration import PolicyConfig  # noqa: E402
+from patchalign.configuration import PolicyConfig  # noqa: E402
 
 # A box inside the default (GNFactor) workspace where the hand-built scenes live.
 SCENE_LOWER = (0.0, -0.4, 0.75)

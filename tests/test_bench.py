@@ -136,7 +136,7 @@ def test_memory_child_reports_peaks(policy):
 
 def test_bench_config_and_cli():
     from patchalign.cli import build_parser
-    from patchalign.policy.configuration import PolicyConfig
+    from patchalign.configuration import PolicyConfig
 
     assert bench.bench_config("rlbench") == PolicyConfig(backbone_weights="random")
     assert bench.bench_config("metaworld").backbone_weights == "random"

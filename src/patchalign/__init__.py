@@ -14,9 +14,9 @@ from __future__ import annotations
 __version__ = "0.1.0"
 
 _LAZY = {
-    "PolicyConfig": "patchalign.policy.configuration",
+    "PolicyConfig": "patchalign.configuration",
     "PatchAlignPolicy": "patchalign.policy.modeling",
-    "FUSION_VARIANTS": "patchalign.policy.configuration",
+    "FUSION_VARIANTS": "patchalign.configuration",
 }
 
 

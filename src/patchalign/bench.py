@@ -50,7 +50,7 @@ from patchalign import atomic
 if TYPE_CHECKING:  # heavy imports stay inside functions (``patchalign --help`` must be fast)
     import torch
 
-    from patchalign.policy.configuration import PolicyConfig
+    from patchalign.configuration import PolicyConfig
     from patchalign.policy.modeling import PatchAlignPolicy
 
 WHATS = ("train", "predict", "points", "memory", "profile")
@@ -75,7 +75,7 @@ def bench_config(name: str) -> "PolicyConfig":
     ``metaworld`` / ``smoke``: the model section of that training preset; a path: a JSON file
     holding a PolicyConfig dict or a TrainConfig (its ``model`` section is used).
     """
-    from patchalign.policy.configuration import PolicyConfig
+    from patchalign.configuration import PolicyConfig
 
     if name == "rlbench":
         return PolicyConfig(backbone_weights="random")
@@ -496,7 +496,7 @@ def memory_child(config_dict: dict[str, Any], batch: int, precision: str, steps:
 
     import torch
 
-    from patchalign.policy.configuration import PolicyConfig
+    from patchalign.configuration import PolicyConfig
     from patchalign.policy.modeling import PatchAlignPolicy
 
     torch.set_num_threads(threads)

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from patchalign.configuration import PolicyConfig
 from patchalign.encoders.regions import (
     MiniPointNet,
     PointRegions,
@@ -35,7 +36,6 @@ from patchalign.encoders.regions import (
     window_offsets,
 )
 from patchalign.geometry import k_nearest
-from patchalign.policy.configuration import PolicyConfig
 
 
 def patch_positions(

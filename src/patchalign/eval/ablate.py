@@ -200,7 +200,7 @@ def plot(results: dict[str, Any], run_dirs: dict[str, dict[int, Path]], out: Pat
 
 
 def run_ablation(args: argparse.Namespace) -> int:
-    from patchalign.policy.configuration import FUSION_VARIANTS
+    from patchalign.configuration import FUSION_VARIANTS
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -278,7 +278,7 @@ def register(subparsers) -> None:
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--benchmark", choices=("metaworld", "offline"), default="metaworld")
     p.add_argument("--tasks", help="comma-separated tasks (Meta-World)")
-    from patchalign.policy.configuration import FUSION_VARIANTS
+    from patchalign.configuration import FUSION_VARIANTS
 
     p.add_argument("--variants", default=",".join(FUSION_VARIANTS), help="comma-separated fusions (default: all)")
     p.add_argument("--seeds", default="0")

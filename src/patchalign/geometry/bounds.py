@@ -19,6 +19,8 @@ from typing import Any, Mapping, Union
 import numpy as np
 import torch
 
+from patchalign.configuration import GNFACTOR_LOWER, GNFACTOR_UPPER
+
 __all__ = ["WorkspaceBounds", "GNFACTOR_BOUNDS"]
 
 ArrayLike = Union[torch.Tensor, np.ndarray]
@@ -127,5 +129,5 @@ class WorkspaceBounds:
         return cls(lower=data["lower"], upper=data["upper"])
 
 
-GNFACTOR_BOUNDS = WorkspaceBounds(lower=(-0.150, -0.596, 0.673), upper=(0.688, 0.558, 1.552))
+GNFACTOR_BOUNDS = WorkspaceBounds(lower=GNFACTOR_LOWER, upper=GNFACTOR_UPPER)
 """3D Diffuser Actor's PerAct/GNFactor RLBench workspace (after its 0.08 m buffer)."""

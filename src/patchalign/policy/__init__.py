@@ -4,7 +4,7 @@
 does not load open_clip and diffusers.
 """
 
-from patchalign.policy.configuration import FUSION_VARIANTS, PolicyConfig
+from patchalign.configuration import FUSION_VARIANTS, PolicyConfig
 
 
 def __getattr__(name: str):

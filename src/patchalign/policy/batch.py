@@ -11,7 +11,7 @@ from typing import Any
 import torch
 
 from patchalign.geometry import check_unit_quaternion
-from patchalign.policy.configuration import PolicyConfig
+from patchalign.configuration import PolicyConfig
 
 
 def _tensor(batch: dict[str, Any], key: str) -> torch.Tensor:

@@ -13,15 +13,18 @@ import warnings
 from typing import Any
 
 import torch
-from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
 
-from patchalign.policy.configuration import PolicyConfig
+from patchalign.configuration import PolicyConfig
 
 
 class TrajectoryDiffusion:
     """Forward noising for training and fresh samplers for inference."""
 
     def __init__(self, config: PolicyConfig):
+        # diffusers is imported here, not with the module: its package import loads torch._dynamo
+        # (seconds), which a program that only reads configs or checkpoints never needs.
+        from diffusers import DDPMScheduler
+
         self.num_train_timesteps = config.num_train_timesteps
         self.timestep_spacing = config.timestep_spacing
         common = dict(num_train_timesteps=config.num_train_timesteps, prediction_type=config.prediction_type,
@@ -63,6 +66,8 @@ class TrajectoryDiffusion:
 
     def samplers(self, kind: str, steps: int) -> tuple[Any, Any]:
         """A (position, rotation) pair of schedulers with ``steps`` inference steps set."""
+        from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
+
         if kind == "ddpm":
             pair = (DDPMScheduler.from_config(self.position.config), DDPMScheduler.from_config(self.rotation.config))
         elif kind == "ddim":

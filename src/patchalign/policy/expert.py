@@ -26,7 +26,7 @@ from torch import nn
 from patchalign.fusion import SceneTokens
 from patchalign.geometry import farthest_point_sample, gather
 from patchalign.policy.attention import AttentionBlock, RotaryPositionEncoding3D
-from patchalign.policy.configuration import PolicyConfig
+from patchalign.configuration import PolicyConfig
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:

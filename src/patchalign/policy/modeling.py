@@ -35,7 +35,7 @@ from patchalign.encoders.vision import VisionEncoder
 from patchalign.fusion import SceneFusion, SceneTokens, patch_positions
 from patchalign.geometry import matrix_to_rotation_6d, quaternion_to_matrix, rotation_6d_to_quaternion
 from patchalign.policy.batch import validate_batch
-from patchalign.policy.configuration import CONFIG_NAME, WEIGHTS_NAME, PolicyConfig
+from patchalign.configuration import CONFIG_NAME, WEIGHTS_NAME, PolicyConfig
 from patchalign.policy.diffusion import TrajectoryDiffusion
 from patchalign.policy.expert import ActionExpert, ExpertContext
 

@@ -26,7 +26,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from patchalign.policy.configuration import CONFIG_NAME, WEIGHTS_NAME
+from patchalign.configuration import CONFIG_NAME, WEIGHTS_NAME
 
 log = logging.getLogger(__name__)
 

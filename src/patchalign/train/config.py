@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from patchalign.atomic import write_json_atomic
-from patchalign.policy.configuration import RENAMED_FIELDS, PolicyConfig
+from patchalign.configuration import RENAMED_FIELDS, PolicyConfig
 
 # Validation metrics where lower is better (what ``best_metric`` may name). The first four are
 # loss terms; the last two need ``val_sample_actions``.

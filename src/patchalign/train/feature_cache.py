@@ -28,7 +28,7 @@ from patchalign.data import EpisodeStore, SamplerConfig
 from patchalign.data.sampler import resize_images
 from patchalign.encoders.clip_weights import fingerprint, load_clip
 from patchalign.encoders.vision import FrozenCLIPResNet, levels_for_stride
-from patchalign.policy.configuration import PolicyConfig
+from patchalign.configuration import PolicyConfig
 
 log = logging.getLogger(__name__)
 

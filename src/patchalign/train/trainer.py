@@ -51,7 +51,7 @@ from patchalign.atomic import write_json_atomic
 from patchalign.data import EpisodeDataset, EpisodeStore, EpochSampler, collate_samples, split_episodes
 from patchalign.train.feature_cache import sampler_config_for
 from patchalign.data.augment import rescale_rgb_pcd
-from patchalign.policy.configuration import WEIGHTS_NAME
+from patchalign.configuration import WEIGHTS_NAME
 from patchalign.policy.modeling import PatchAlignPolicy
 from patchalign.train import checkpoint as ckpt
 from patchalign.train.config import OptimConfig, TrainConfig
