@@ -115,7 +115,7 @@ def test_the_oracle_sees_nothing_when_the_robot_holds_still(env, paper_states):
 
 def test_cli_end_to_end_with_a_lazily_loaded_checkpoint(split, tmp_path):
     """`patchalign eval --benchmark calvin` in a fresh process: the checkpoint loads on the first
-    prediction, after PyBullet's EGL plugin (this order segfaulted before patchalign.envs.gl_order)."""
+    prediction, after PyBullet's EGL plugin (this order segfaulted before patchalign.benchmarks.gl_order)."""
     sys.path.insert(0, os.path.dirname(__file__))
     from conftest import tiny_config
 

@@ -8,7 +8,7 @@ import torch
 
 from conftest import make_batch, tiny_config
 from patchalign.data.sampler import history_window
-from patchalign.eval.runner import StepOutcome, run_closed_loop
+from patchalign.benchmarks.runner import StepOutcome, run_closed_loop
 from patchalign.policy.closed_loop import ClosedLoop, Observation, observation_batch
 
 

@@ -1,4 +1,4 @@
-"""The import-order rule of patchalign.envs.gl_order, checked for each benchmark in a fresh process.
+"""The import-order rule of patchalign.benchmarks.gl_order, checked for each benchmark in a fresh process.
 
 Importing triton after a GL context exists segfaults (on these machines: MuJoCo's EGL context,
 PyBullet's EGL plugin). Each simulator's factory must therefore import the policy stack before
@@ -32,8 +32,8 @@ def assert_ok(proc: subprocess.CompletedProcess) -> None:
 def test_metaworld_env_then_a_lazy_checkpoint_load():
     assert_ok(run_fresh("""
         import sys
-        from patchalign.envs.metaworld.env import MetaWorldEnv
-        from patchalign.envs.gl_order import policy_stack_imported
+        from patchalign.benchmarks.metaworld.env import MetaWorldEnv
+        from patchalign.benchmarks.gl_order import policy_stack_imported
         assert "diffusers" not in sys.modules
         env = MetaWorldEnv("reach-v3", cameras=("corner2",), image_size=32)
         obs = env.reset(seed=0)  # renders: the GL context exists now
@@ -53,7 +53,7 @@ def test_calvin_factory_imports_the_policy_stack_before_the_env(tmp_path):
     (split / ".hydra" / "merged_config.yaml").write_text("env: {}\n")
     assert_ok(run_fresh(f"""
         import sys, types
-        from patchalign.envs.gl_order import policy_stack_imported
+        from patchalign.benchmarks.gl_order import policy_stack_imported
         seen = []
         hydra, utils = types.ModuleType("hydra"), types.ModuleType("hydra.utils")
         utils.instantiate = lambda cfg, **kw: seen.append((policy_stack_imported(), kw)) or "env"
@@ -73,7 +73,7 @@ def test_calvin_factory_imports_the_policy_stack_before_the_env(tmp_path):
 def test_rlbench_factory_imports_the_policy_stack_before_the_env():
     assert_ok(run_fresh("""
         import sys
-        from patchalign.envs.gl_order import policy_stack_imported
+        from patchalign.benchmarks.gl_order import policy_stack_imported
         import patchalign.eval.rlbench as rlbench
         seen = []
         rlbench._RLBenchEnvironment = lambda config: seen.append(policy_stack_imported()) or "env"

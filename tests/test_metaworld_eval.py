@@ -86,7 +86,7 @@ def test_eval_keeps_each_benchmarks_protocol_episode_count_unless_told(monkeypat
         (out / "results.md").write_text(title)
         return {}
 
-    monkeypatch.setattr("patchalign.eval.report.write_report", fake_report)
+    monkeypatch.setattr("patchalign.benchmarks.report.write_report", fake_report)
     extra = []
     if benchmark == "calvin":  # the CLI checks the split and the instructions before evaluating
         (tmp_path / "split" / ".hydra").mkdir(parents=True)

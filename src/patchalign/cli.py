@@ -16,7 +16,7 @@ import sys
 
 # Modules that contribute sub-commands, in the order ``--help`` lists them.
 _COMMAND_MODULES = (
-    "patchalign.envs.metaworld.cli",  # collect metaworld
+    "patchalign.benchmarks.metaworld.cli",  # collect metaworld
     "patchalign.data.readers.cli",  # convert rlbench-packaged | rlbench-raw | calvin
     "patchalign.train.cli",  # train, cache-features
     "patchalign.eval.cli",  # eval

@@ -12,7 +12,7 @@ imports ``rlbench`` / ``calvin_env`` only when called), so their episode loops
 are tested with small fakes of the same interface. What they share is the
 policy's closed-loop face, :class:`patchalign.policy.closed_loop.ClosedLoop`
 (gripper history, planning, action queue), and the one episode loop,
-:func:`patchalign.eval.runner.run_closed_loop`; Meta-World's rollout uses both too.
+:func:`patchalign.benchmarks.runner.run_closed_loop`; Meta-World's rollout uses both too.
 
 A *predictor* is any callable ``batch -> (B, L, 8)`` tensor taking the
 canonical batch of ``docs/contracts.md`` (B = 1 here) and returning absolute

@@ -20,8 +20,8 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from patchalign.eval.metaworld import METAWORLD_EPISODES, evaluate_metaworld
-from patchalign.eval.predictors import CheckpointPredictor
+from patchalign.benchmarks.metaworld.evaluate import METAWORLD_EPISODES, evaluate_metaworld
+from patchalign.benchmarks.predictors import CheckpointPredictor
 from patchalign.train.checkpoint import policy_folder, train_config_of
 
 log = logging.getLogger(__name__)
@@ -96,7 +96,7 @@ def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path, tasks: list[str
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from patchalign.eval.report import write_report
+    from patchalign.benchmarks.report import write_report
 
     seeds = [int(s) for s in str(args.seeds).split(",") if s != ""]
     tasks = [t for t in (args.tasks or "").split(",") if t]
@@ -113,7 +113,7 @@ def run_eval(args: argparse.Namespace) -> int:
         folder = policy_folder(args.checkpoint, best=args.best)
         out = Path(args.out or (folder / f"eval_{args.benchmark}"))
     if args.benchmark == "metaworld":
-        from patchalign.envs.metaworld.tasks import parse_task_list
+        from patchalign.benchmarks.metaworld.tasks import parse_task_list
 
         if not tasks:
             raise SystemExit("--tasks is required for Meta-World (e.g. --tasks reach-v3,push-v3)")

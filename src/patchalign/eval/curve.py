@@ -53,8 +53,8 @@ def mean_success(results: dict[str, Any]) -> float:
 
 def run_curve(args: argparse.Namespace) -> int:
     from patchalign.eval.ablate import validation_curves
-    from patchalign.eval.metaworld import evaluate_metaworld
-    from patchalign.eval.report import write_report
+    from patchalign.benchmarks.metaworld.evaluate import evaluate_metaworld
+    from patchalign.benchmarks.report import write_report
 
     runs = [Path(r) for r in args.runs.split(",") if r]
     tasks = [t for t in args.tasks.split(",") if t]

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from patchalign.eval.runner import StepOutcome, run_closed_loop
+from patchalign.benchmarks.runner import StepOutcome, run_closed_loop
 from patchalign.policy.closed_loop import ClosedLoop, Observation, PoseHistory, Predictor, observation_batch
 
 logger = logging.getLogger(__name__)
@@ -186,7 +186,7 @@ class EpisodeOutcome:
 
 def run_episode(task_env: Any, predictor: Predictor, config: RLBenchEvalConfig, task: str, rng: random.Random, recoverable: tuple[type[BaseException], ...]) -> EpisodeOutcome:
     """One test episode: reset, then predict and execute keyposes until success or a limit
-    (the shared loop of :mod:`patchalign.eval.runner`, one keypose per step)."""
+    (the shared loop of :mod:`patchalign.benchmarks.runner`, one keypose per step)."""
     descriptions, obs = task_env.reset()
     descriptions = [d for d in descriptions if isinstance(d, str) and d.strip()]
     if not descriptions:
@@ -242,7 +242,7 @@ def evaluate_rlbench(
         checkpoint: recorded in the results.
 
     Returns:
-        results in the format of :func:`patchalign.eval.report.write_report`,
+        results in the format of :func:`patchalign.benchmarks.report.write_report`,
         with per-task ``episodes`` and failure counts per reason.
     """
     config = config or RLBenchEvalConfig()
@@ -332,7 +332,7 @@ class _RLBenchEnvironment:
 
 def make_rlbench_env(config: RLBenchEvalConfig) -> Any:
     """Launch RLBench for ``config`` (raises :class:`RLBenchNotInstalledError` with install steps)."""
-    from patchalign.envs.gl_order import import_policy_stack
+    from patchalign.benchmarks.gl_order import import_policy_stack
 
-    import_policy_stack()  # before CoppeliaSim's GL context (see patchalign.envs.gl_order)
+    import_policy_stack()  # before CoppeliaSim's GL context (see patchalign.benchmarks.gl_order)
     return _RLBenchEnvironment(config)

@@ -1,7 +1,7 @@
 """Meta-World evaluation of a checkpoint or of the closed-loop ceiling, in the report format.
 
-The rollout itself is :mod:`patchalign.envs.metaworld.rollout` (the shared loop of
-:mod:`patchalign.eval.runner`); this module chooses the predictor, the controller and the
+The rollout itself is :mod:`patchalign.benchmarks.metaworld.rollout` (the shared loop of
+:mod:`patchalign.benchmarks.runner`); this module chooses the predictor, the controller and the
 views from the checkpoint's training configuration and gathers the per-task results.
 """
 
@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from patchalign.eval.predictors import CheckpointPredictor, preloaded
+from patchalign.benchmarks.predictors import CheckpointPredictor, preloaded
 from patchalign.train.checkpoint import train_config_of
 
 log = logging.getLogger(__name__)
@@ -53,11 +53,11 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
     """Success of a checkpoint on Meta-World tasks; results in the report format.
 
     With ``checkpoint=None`` and ``oracle_config`` (a train config dict, e.g. a preset's), the
-    closed-loop ceiling is evaluated instead: :class:`~patchalign.envs.metaworld.oracle.ExpertOracle`
+    closed-loop ceiling is evaluated instead: :class:`~patchalign.benchmarks.metaworld.oracle.ExpertOracle`
     returning that config's training target, through the same rollout and report.
     """
-    from patchalign.envs.metaworld.rollout import EnvConfig, evaluate_task
-    from patchalign.envs.metaworld.tasks import validate_task
+    from patchalign.benchmarks.metaworld.rollout import EnvConfig, evaluate_task
+    from patchalign.benchmarks.metaworld.tasks import validate_task
 
     for task in tasks:
         validate_task(task)
@@ -69,7 +69,7 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
     horizon = int(model["horizon"])
     replan = replan_every or max(1, horizon // 2)
     env_config = EnvConfig(cameras=cameras, image_size=int(model["image_size"]))
-    from patchalign.envs.metaworld.controller import controller_for_target
+    from patchalign.benchmarks.metaworld.controller import controller_for_target
 
     target = _oracle_target(cfg) if oracle_config is not None else cfg.get("data", {}).get("trajectory_target", "measured")
     controller = controller_for_target(target)
@@ -90,7 +90,7 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
                     str(checkpoint), device=device, precision=precision, sampler=sampler,
                     num_inference_steps=num_inference_steps, seed=seed, compile_policy=compile_policy))
             else:
-                from patchalign.envs.metaworld.oracle import ExpertOracle
+                from patchalign.benchmarks.metaworld.oracle import ExpertOracle
 
                 factory = functools.partial(ExpertOracle, horizon=horizon, target=target)
             out = evaluate_task(
@@ -113,9 +113,9 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
 
 
 def _expert_successes(task: str, seeds: list[int], max_steps: int | None) -> int:
-    from patchalign.envs.metaworld.collect import expert_success_step
-    from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
-    from patchalign.envs.metaworld.tasks import expert_policy
+    from patchalign.benchmarks.metaworld.collect import expert_success_step
+    from patchalign.benchmarks.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
+    from patchalign.benchmarks.metaworld.tasks import expert_policy
 
     expert = expert_policy(task)
     with MetaWorldEnv(task, render=False, max_steps=max_steps or MAX_EPISODE_STEPS) as env:

@@ -8,9 +8,11 @@
 - :mod:`.controller`: tracks absolute target positions with Meta-World's
   delta actions.
 - :mod:`.collect`: scripted-expert demonstrations into an ``EpisodeStore``.
-- :mod:`.rollout`: receding-horizon execution and evaluation of a policy.
+- :mod:`.rollout`: receding-horizon episodes of a predictor (the shared loop of
+  :mod:`patchalign.benchmarks.runner`), in parallel workers.
+- :mod:`.evaluate`: a checkpoint or the ceiling on a task list, in the report format.
 - :mod:`.oracle`: the closed-loop ceiling, a perfect learner of the training target.
-- :mod:`.defaults`: what collection records unless told otherwise.
+- :mod:`.defaults`: the view, image size and target, each defaulted once.
 - :mod:`.seeds`: the disjoint seed spaces of collection and evaluation.
 - :mod:`.cli`: ``patchalign collect metaworld``.
 
