@@ -16,14 +16,14 @@ import numpy as np
 import pytest
 import torch
 
-from patchalign.data.readers.calvin import (
+from patchalign.benchmarks.calvin.format import (
     STANDARD_STATIC_CAMERA,
     CalvinStaticCamera,
     euler_xyz_to_quaternion,
     robot_obs_to_pose,
 )
-from patchalign.eval import calvin as calvin_eval
-from patchalign.eval.calvin import (
+from patchalign.benchmarks.calvin import evaluate as calvin_eval
+from patchalign.benchmarks.calvin.evaluate import (
     CalvinEvalConfig,
     CalvinNotInstalledError,
     InitialState,

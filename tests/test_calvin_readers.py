@@ -15,8 +15,8 @@ import pytest
 import torch
 
 from patchalign.data import EpisodeStore
-from patchalign.data.readers import UnsafePickleError
-from patchalign.data.readers.calvin import (
+from patchalign.benchmarks.conversion import UnsafePickleError
+from patchalign.benchmarks.calvin.format import (
     PAPER_TASK_IDS,
     STANDARD_STATIC_CAMERA,
     CalvinStaticCamera,

@@ -22,8 +22,8 @@ pytestmark = pytest.mark.skipif(
     reason="needs calvin_env and calvin_models (docs/calvin.md)",
 )
 
-from patchalign.data.readers.calvin import PAPER_TASKS  # noqa: E402
-from patchalign.eval.calvin import (  # noqa: E402
+from patchalign.benchmarks.calvin.format import PAPER_TASKS  # noqa: E402
+from patchalign.benchmarks.calvin.evaluate import (  # noqa: E402
     CalvinEvalConfig,
     InitialState,
     _reset,
@@ -146,7 +146,7 @@ def test_cli_chains_with_calvins_own_instructions(split, tmp_path):
     sys.path.insert(0, os.path.dirname(__file__))
     from conftest import tiny_config
 
-    from patchalign.eval.calvin import calvin_validation_instructions
+    from patchalign.benchmarks.calvin.evaluate import calvin_validation_instructions
     from patchalign.policy.modeling import PatchAlignPolicy
 
     assert len(calvin_validation_instructions()) == 34

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from patchalign.eval.rlbench import (
+from patchalign.benchmarks.rlbench.evaluate import (
     RLBenchEvalConfig,
     RLBenchNotInstalledError,
     evaluate_rlbench,

@@ -62,7 +62,7 @@ def test_calvin_factory_imports_the_policy_stack_before_the_env(tmp_path):
         omegaconf.OmegaConf = types.SimpleNamespace(load=lambda path: types.SimpleNamespace(env={{}}))
         sys.modules.update({{"hydra": hydra, "hydra.utils": utils, "omegaconf": omegaconf,
                             "calvin_env": types.ModuleType("calvin_env")}})
-        from patchalign.eval.calvin import CalvinEvalConfig, make_calvin_env
+        from patchalign.benchmarks.calvin.evaluate import CalvinEvalConfig, make_calvin_env
         assert "diffusers" not in sys.modules
         assert make_calvin_env(CalvinEvalConfig(dataset_dir={str(split)!r})) == "env"
         assert seen == [(True, {{"show_gui": False, "use_vr": False, "use_scene_info": True, "use_egl": True}})], seen
@@ -74,7 +74,7 @@ def test_rlbench_factory_imports_the_policy_stack_before_the_env():
     assert_ok(run_fresh("""
         import sys
         from patchalign.benchmarks.gl_order import policy_stack_imported
-        import patchalign.eval.rlbench as rlbench
+        import patchalign.benchmarks.rlbench.evaluate as rlbench
         seen = []
         rlbench._RLBenchEnvironment = lambda config: seen.append(policy_stack_imported()) or "env"
         assert "diffusers" not in sys.modules

@@ -67,9 +67,9 @@ def test_the_oracle_command_refuses_a_checkpoint_and_other_benchmarks():
 @pytest.mark.parametrize("benchmark, field", [("rlbench", "episodes_per_task"), ("calvin", "trials_per_task")])
 def test_eval_keeps_each_benchmarks_protocol_episode_count_unless_told(monkeypatch, tmp_path, benchmark, field):
     """``--episodes`` omitted: RLBench and CALVIN keep their configs' 25 (the paper's protocol)."""
-    import patchalign.eval.calvin as calvin
+    import patchalign.benchmarks.calvin.evaluate as calvin
     import patchalign.eval.cli as cli
-    import patchalign.eval.rlbench as rlbench
+    import patchalign.benchmarks.rlbench.evaluate as rlbench
 
     seen = []
 

@@ -19,9 +19,9 @@ import torch
 from PIL import Image
 
 from patchalign.data import EpisodeStore
-from patchalign.data.readers import UnsafePickleError, restricted_loads
-from patchalign.data.readers.keyframes import discover_keyframes, keyframe_observation_frames
-from patchalign.data.readers.rlbench import (
+from patchalign.benchmarks.conversion import UnsafePickleError, restricted_loads
+from patchalign.benchmarks.keyframes import discover_keyframes, keyframe_observation_frames
+from patchalign.benchmarks.rlbench.format import (
     PACKAGED_CAMERAS,
     RLBENCH_DEPTH_SCALE,
     convert_rlbench_packaged,

@@ -17,7 +17,7 @@ import sys
 # Modules that contribute sub-commands, in the order ``--help`` lists them.
 _COMMAND_MODULES = (
     "patchalign.benchmarks.metaworld.cli",  # collect metaworld
-    "patchalign.data.readers.cli",  # convert rlbench-packaged | rlbench-raw | calvin
+    "patchalign.benchmarks.convert",  # convert rlbench-packaged | rlbench-raw | calvin
     "patchalign.train.cli",  # train, cache-features
     "patchalign.eval.cli",  # eval
     "patchalign.eval.ablate",  # ablate

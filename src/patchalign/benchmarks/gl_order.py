@@ -5,7 +5,7 @@ EGL context segfaults inside libc, whichever simulator made the context: MuJoCo'
 (Meta-World), PyBullet's EGL plugin (CALVIN) or CoppeliaSim (RLBench). A checkpoint loaded
 lazily, on the first prediction, is exactly that order. So every place that creates a GL
 context calls :func:`import_policy_stack` first — :class:`patchalign.benchmarks.rendering.RgbdRenderer`,
-:func:`patchalign.eval.calvin.make_calvin_env` and :func:`patchalign.eval.rlbench.make_rlbench_env`
+:func:`patchalign.benchmarks.calvin.evaluate.make_calvin_env` and :func:`patchalign.benchmarks.rlbench.evaluate.make_rlbench_env`
 — and no command, worker or script has to remember the rule. ``tests/test_gl_order.py`` checks
 each benchmark's factory in a fresh process.
 """

@@ -11,7 +11,7 @@
 * :func:`make_synthetic_store` — box-reaching scenes with exact geometry for
   tests and smoke runs (``synthetic.py``).
 
-Benchmark readers (``patchalign.data.readers``) convert external formats into
+Benchmark converters (``patchalign.benchmarks.rlbench.format``, ``...calvin.format``) turn external formats into
 :class:`Episode` objects and are imported on their own.
 """
 
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import importlib
 
-# Names are resolved on first use: the command-line parser imports ``patchalign.data.readers.cli``
+# Names are resolved on first use: the command-line parser imports ``patchalign.benchmarks.convert``
 # (and with it this package), and importing torch and zarr here made ``patchalign --help`` slow.
 _LAZY = {
     "RandomRescale": "augment", "random_rescale": "augment", "rescale_rgb_pcd": "augment",

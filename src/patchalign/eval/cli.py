@@ -43,13 +43,13 @@ def _oracle_train_config(args: argparse.Namespace) -> dict[str, Any]:
 
 def _calvin_instructions(args: argparse.Namespace, train_config: dict[str, Any]) -> dict[str, str]:
     """CALVIN's validation annotations, overridden by the training store's, overridden by --instructions."""
-    from patchalign.eval.calvin import calvin_validation_instructions, first_instructions, load_instructions
+    from patchalign.benchmarks.calvin.evaluate import calvin_validation_instructions, first_instructions, load_instructions
 
     instructions = dict(calvin_validation_instructions() or {})
     store = train_config.get("data", {}).get("store")
     if store and Path(store).exists():
         from patchalign.data import EpisodeStore
-        from patchalign.data.readers.calvin import instructions_of_store_tasks
+        from patchalign.benchmarks.calvin.format import instructions_of_store_tasks
 
         instructions.update(first_instructions(instructions_of_store_tasks(EpisodeStore.open(store))))
     if args.instructions:
@@ -58,7 +58,7 @@ def _calvin_instructions(args: argparse.Namespace, train_config: dict[str, Any])
 
 
 def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path, tasks: list[str], seeds: list[int]) -> dict[str, Any]:
-    from patchalign.eval.calvin import (
+    from patchalign.benchmarks.calvin.evaluate import (
         CalvinEvalConfig,
         evaluate_calvin,
         evaluate_calvin_chains,
@@ -127,7 +127,7 @@ def run_eval(args: argparse.Namespace) -> int:
             compile_policy=args.compile,
         )
     elif args.benchmark == "rlbench":
-        from patchalign.eval.rlbench import RLBenchEvalConfig, evaluate_rlbench
+        from patchalign.benchmarks.rlbench.evaluate import RLBenchEvalConfig, evaluate_rlbench
 
         model = train_config_of(folder)["model"]
         # Each benchmark's config owns its protocol's episode count (25 for RLBench and CALVIN).

@@ -52,7 +52,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from patchalign.data.readers.calvin import (
+from patchalign.benchmarks.calvin.format import (
     CALVIN_TASKS,
     CalvinStaticCamera,
     quaternion_to_euler_xyz,

@@ -18,7 +18,7 @@ Two sources are read (layouts in ``shared/spec/formats.md``):
 
 2. **Raw RLBench demos** (``episodeN/low_dim_obs.pkl``, ``{cam}_rgb/{i}.png``,
    ``{cam}_depth/{i}.png``, ``variation_descriptions.pkl``), cut into
-   keyframes with :func:`~patchalign.data.readers.keyframes.discover_keyframes`.
+   keyframes with :func:`~patchalign.benchmarks.keyframes.discover_keyframes`.
 
 Both produce the same :class:`~patchalign.data.Episode`: T = K frames, frame
 t observes the scene at the t-th observation frame (frame 0, then every
@@ -58,8 +58,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from patchalign.data.readers import ConversionSummary, open_output_store, restricted_loads, save_npy_atomic
-from patchalign.data.readers.keyframes import (
+from patchalign.benchmarks.conversion import ConversionSummary, open_output_store, restricted_loads, save_npy_atomic
+from patchalign.benchmarks.keyframes import (
     DEFAULT_REST_COOLDOWN,
     DEFAULT_VELOCITY_ATOL,
     discover_keyframes,

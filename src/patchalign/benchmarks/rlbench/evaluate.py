@@ -127,7 +127,7 @@ class RLBenchEvalConfig:
 # ------------------------------------------------------------------- batches
 def _rlbench_pose(obs: Any) -> np.ndarray:
     """RLBench's gripper state -> our (8,) pose (RLBench's quaternion is already xyzw)."""
-    from patchalign.data.readers.rlbench import poses_to_xyzw
+    from patchalign.benchmarks.rlbench.format import poses_to_xyzw
 
     pose = np.concatenate([np.asarray(obs.gripper_pose, dtype=np.float64).reshape(7), [float(obs.gripper_open)]])
     return poses_to_xyzw(pose[None], order="xyzw", name="RLBench observation gripper_pose")[0]

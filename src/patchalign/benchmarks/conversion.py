@@ -1,31 +1,22 @@
-"""Readers and converters of external benchmark data into the episode store.
+"""What the converters of external benchmark data share.
 
-Each benchmark's own format becomes :class:`~patchalign.data.Episode` objects
-in an :class:`~patchalign.data.EpisodeStore` (``docs/contracts.md``); nothing
-downstream knows which benchmark a sample came from.
+Each benchmark's own format becomes :class:`~patchalign.data.Episode` objects in an
+:class:`~patchalign.data.EpisodeStore` (``docs/contracts.md``); nothing downstream knows which
+benchmark a sample came from. The converters: :mod:`patchalign.benchmarks.rlbench.format`
+(3D Diffuser Actor's packaged ``.dat`` demos and raw RLBench demos -> keyframe episodes) and
+:mod:`patchalign.benchmarks.calvin.format` (CALVIN's per-frame ``.npz`` + language segments ->
+one dense episode per segment); the keyframe rule is :mod:`patchalign.benchmarks.keyframes`;
+the command is ``patchalign convert`` (:mod:`patchalign.benchmarks.convert`).
 
-* :mod:`.rlbench`: 3D Diffuser Actor's packaged RLBench demos (``.dat``) and
-  raw RLBench demos (``low_dim_obs.pkl`` + PNGs) -> keyframe-only episodes.
-* :mod:`.calvin`: the CALVIN data set (per-frame ``.npz`` + language
-  segments) -> one dense episode per language segment.
-* :mod:`.keyframes`: the keyframe rule (gripper changes, arm at rest, last
-  frame).
-* :mod:`.cli`: ``patchalign convert rlbench-packaged | rlbench-raw | calvin``.
-
-This file also holds what the readers share: the benchmarks ship pickles
-(RLBench's ``Demo`` objects, 3DDA's tensors, CALVIN's annotation ``.npy``),
-and unpickling runs whatever a file names. :func:`restricted_loads` only
-resolves an allow-list of harmless globals (containers, numpy arrays, torch
-tensors) plus the stand-in classes a reader asks for, so a tampered data file
-fails with an error naming the global it wanted instead of running code.
-
-The converters are imported lazily so that ``patchalign --help`` (which
-imports :mod:`.cli`) stays fast.
+The benchmarks ship pickles (RLBench's ``Demo`` objects, 3DDA's tensors, CALVIN's annotation
+``.npy``), and unpickling runs whatever a file names. :func:`restricted_loads` only resolves an
+allow-list of harmless globals (containers, numpy arrays, torch tensors) plus the stand-in
+classes a reader asks for, so a tampered data file fails with an error naming the global it
+wanted instead of running code.
 """
 
 from __future__ import annotations
 
-import importlib
 import io
 import os
 import pickle
@@ -40,56 +31,7 @@ import numpy as np
 if TYPE_CHECKING:
     from patchalign.data import EpisodeStore
 
-__all__ = [
-    "ConversionSummary",
-    "UnsafePickleError",
-    "open_output_store",
-    "restricted_loads",
-    "save_npy_atomic",
-    # lazily imported from the submodules:
-    "PackagedDemo",
-    "RawDemo",
-    "read_packaged_demo",
-    "read_raw_demo",
-    "convert_rlbench_packaged",
-    "convert_rlbench_raw",
-    "decode_rlbench_depth",
-    "discover_keyframes",
-    "CalvinFrame",
-    "CalvinStaticCamera",
-    "LanguageSegment",
-    "PAPER_TASK_IDS",
-    "PAPER_TASKS",
-    "read_calvin_frame",
-    "read_language_segments",
-    "convert_calvin",
-]
-
-_LAZY = {
-    "PackagedDemo": "rlbench",
-    "RawDemo": "rlbench",
-    "read_packaged_demo": "rlbench",
-    "read_raw_demo": "rlbench",
-    "convert_rlbench_packaged": "rlbench",
-    "convert_rlbench_raw": "rlbench",
-    "decode_rlbench_depth": "rlbench",
-    "discover_keyframes": "keyframes",
-    "CalvinFrame": "calvin",
-    "CalvinStaticCamera": "calvin",
-    "LanguageSegment": "calvin",
-    "PAPER_TASK_IDS": "calvin",
-    "PAPER_TASKS": "calvin",
-    "read_calvin_frame": "calvin",
-    "read_language_segments": "calvin",
-    "convert_calvin": "calvin",
-}
-
-
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        module = importlib.import_module(f"{__name__}.{_LAZY[name]}")
-        return getattr(module, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__all__ = ["ConversionSummary", "UnsafePickleError", "open_output_store", "restricted_loads", "save_npy_atomic"]
 
 
 # ------------------------------------------------------------ safe unpickling
