@@ -32,7 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from patchalign.bench import load_average, time_interleaved, write_json_atomic
+from patchalign.speed.measure import write_json_atomic
+from patchalign.speed.timing import load_average, time_interleaved
 from patchalign.data import EpisodeDataset, EpisodeStore, collate_samples, split_episodes
 from patchalign.policy.modeling import PatchAlignPolicy
 from patchalign.train import checkpoint as ckpt

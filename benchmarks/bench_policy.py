@@ -1,6 +1,6 @@
 """Time one training step and one ``predict_action`` of the policy on CPU (issue 2, item 7).
 
-A thin entry point to :mod:`patchalign.bench` (the same code as ``patchalign bench``): at the
+A thin entry point to :mod:`patchalign.apps.bench` (the same code as ``patchalign bench``): at the
 paper's RLBench configuration it times a training step at batch 8 and 32, fp32 and bf16
 autocast, with and without the frozen-feature cache, and ``predict_action`` at batch 1 for the
 full 100-step DDPM chain and DDIM at fewer steps; medians of interleaved repeats, a table on
@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from patchalign.bench import add_arguments, run_bench
+from patchalign.apps.bench import add_arguments, run_bench
 
 EXPERIMENTS = ("compile", "compile-expert", "compile-policy", "compile-pointnet")
 
@@ -74,7 +74,6 @@ def memory_experiment_child(argv: list[str]) -> int:
     """Subprocess body: peak memory of one training step with or without the change."""
     import json
 
-    from patchalign import bench
     from patchalign.policy.modeling import PatchAlignPolicy
 
     parser = argparse.ArgumentParser()
@@ -84,7 +83,10 @@ def memory_experiment_child(argv: list[str]) -> int:
     parser.add_argument("--proposed", action="store_true")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
-    # Reuse bench.memory_child's measurement with the change applied to the policy it builds.
+    from patchalign.speed.inputs import bench_config
+    from patchalign.speed.measure import memory_child
+
+    # Reuse memory_child's measurement with the change applied to the policy it builds.
     original_init = PatchAlignPolicy.__init__
 
     def init(self, *a, **k):
@@ -93,8 +95,8 @@ def memory_experiment_child(argv: list[str]) -> int:
             APPLY[args.experiment_memory_child](self)
 
     PatchAlignPolicy.__init__ = init
-    config = bench.bench_config(args.config)
-    result = bench.memory_child(config.to_dict(), args.batch, "fp32", 1, "cpu", args.threads)
+    config = bench_config(args.config)
+    result = memory_child(config.to_dict(), args.batch, "fp32", 1, "cpu", args.threads)
     result["proposed"] = args.proposed
     print(json.dumps(result))
     return 0
@@ -124,10 +126,9 @@ def run_experiment(args: argparse.Namespace) -> int:
     """Current code vs the proposed change, same weights, interleaved; JSON + table."""
     import torch
 
-    from patchalign.bench import (
-        _fmt, _group, _predict, bench_config, load_average, make_optimizer, synthetic_batch, train_step,
-        write_json_atomic,
-    )
+    from patchalign.speed.inputs import bench_config, make_optimizer, synthetic_batch, train_step
+    from patchalign.speed.measure import _fmt, _predict, write_json_atomic
+    from patchalign.speed.timing import load_average, time_group
     from patchalign.policy.modeling import PatchAlignPolicy
 
     torch.set_num_threads(args.threads)
@@ -168,7 +169,7 @@ def run_experiment(args: argparse.Namespace) -> int:
                     name = f"predict b1 {sampler}-{steps} {precision} {label}"
                     fns[name] = lambda p=policy, s=sampler, k=steps, pr=precision: _predict(p, one, s, k, pr)
                     params[name] = dict(batch=1, sampler=sampler, steps=steps, precision=precision, variant=label)
-        rows += _group("predict", fns, params, args.repeats, args.warmup)
+        rows += time_group("predict", fns, params, args.repeats, args.warmup)
     if "train" in args.what:
         optimizers = {id(current): make_optimizer(current), id(proposed): make_optimizer(proposed)}
         for policy in (current, proposed):
@@ -180,7 +181,7 @@ def run_experiment(args: argparse.Namespace) -> int:
                     name = f"train b{b_} {precision} {label}"
                     fns[name] = lambda p=policy, pr=precision, d=data: train_step(p, optimizers[id(p)], d, pr)
                     params[name] = dict(batch=b_, precision=precision, variant=label)
-            rows += _group("train", fns, params, args.repeats, args.warmup)
+            rows += time_group("train", fns, params, args.repeats, args.warmup)
 
     memory = run_memory_experiment(args) if "memory" in args.what else []
 

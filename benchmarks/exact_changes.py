@@ -26,7 +26,8 @@ import subprocess
 
 import torch
 
-from patchalign.bench import make_optimizer, synthetic_batch, time_interleaved, train_step
+from patchalign.speed.inputs import make_optimizer, synthetic_batch, train_step
+from patchalign.speed.timing import time_interleaved
 from patchalign.encoders.regions import RegionEncoder
 from patchalign.policy.modeling import PatchAlignPolicy
 from patchalign.atomic import write_json_atomic

@@ -22,7 +22,7 @@ STATEMENTS = {
     "torch": "import torch",
     "policy module": "import patchalign.policy.modeling",
     "policy module + diffusers (as before diffusers was lazy)": "import diffusers, patchalign.policy.modeling",
-    "eval CLI module": "import patchalign.eval.cli",
+    "eval CLI module": "import patchalign.apps.evaluate",
     "policy built (tiny, random CLIP)": (
         "import logging; logging.disable(logging.WARNING);"
         "from patchalign.policy.modeling import PatchAlignPolicy; from patchalign.configuration import PolicyConfig;"

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from patchalign.atomic import write_json_atomic
-from patchalign.bench import time_interleaved
+from patchalign.speed.timing import time_interleaved
 from patchalign.encoders.regions import masked_max
 from patchalign.policy.attention import attend
 

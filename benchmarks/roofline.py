@@ -26,7 +26,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from patchalign.atomic import write_json_atomic
-from patchalign.bench import bench_config, load_average, make_optimizer, synthetic_batch, time_interleaved, train_step
+from patchalign.speed.inputs import bench_config, make_optimizer, synthetic_batch, train_step
+from patchalign.speed.timing import load_average, time_interleaved
 
 # Sub-modules reported separately (FlopCounterMode names modules by class path).
 PARTS = {

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from patchalign.cli import main
-from patchalign.eval.ablate import combine, table1, table3
+from patchalign.apps.ablate import combine, table1, table3
 
 
 def test_table_means_are_the_per_task_means():

@@ -16,7 +16,8 @@ import pytest
 import torch
 
 from conftest import tiny_config
-from patchalign import bench
+from patchalign.apps import bench as bench_app
+from patchalign.speed import inputs, measure, timing
 from patchalign.policy.batch import validate_batch
 from patchalign.policy.modeling import PatchAlignPolicy
 
@@ -29,7 +30,7 @@ def policy() -> PatchAlignPolicy:
 
 def test_synthetic_batch_is_valid_input(policy):
     cfg = policy.config
-    data = bench.synthetic_batch(cfg, 3, seed=1, holes=0.1)
+    data = inputs.synthetic_batch(cfg, 3, seed=1, holes=0.1)
     assert validate_batch(data, cfg, training=True) == 3
     pcd = data["pcd"]
     finite = torch.isfinite(pcd).all(dim=2)
@@ -42,16 +43,16 @@ def test_synthetic_batch_is_valid_input(policy):
         assert ((poses[..., :3] >= lo) & (poses[..., :3] <= hi)).all()
         assert torch.allclose(poses[..., 3:7].norm(dim=-1), torch.ones(poses.shape[:-1]), atol=1e-5)
     # Deterministic in the seed.
-    again = bench.synthetic_batch(cfg, 3, seed=1, holes=0.1)
+    again = inputs.synthetic_batch(cfg, 3, seed=1, holes=0.1)
     assert torch.equal(torch.nan_to_num(again["pcd"]), torch.nan_to_num(pcd))
 
 
 def test_cached_features_give_the_same_loss(policy):
     """The 'cached' training rows must time the same computation minus the frozen backbone."""
     cfg = policy.config
-    data = bench.synthetic_batch(cfg, 2, seed=2)
+    data = inputs.synthetic_batch(cfg, 2, seed=2)
     data["sample_seeds"] = torch.tensor([11, 12])
-    cached = bench.with_backbone_features(policy, data)
+    cached = inputs.with_backbone_features(policy, data)
     assert set(cached["backbone_features"]) == set(policy.vision.levels)
     for level, feat in cached["backbone_features"].items():
         assert feat.shape[:2] == (2, cfg.num_cameras)
@@ -64,22 +65,22 @@ def test_cached_features_give_the_same_loss(policy):
 def test_time_interleaved_runs_each_variant_as_asked():
     calls: list[str] = []
     fns = {name: (lambda name=name: calls.append(name)) for name in ("a", "b", "c")}
-    stats = bench.time_interleaved(fns, repeats=4, warmup=1, repeats_of={"c": 2})
+    stats = timing.time_interleaved(fns, repeats=4, warmup=1, repeats_of={"c": 2})
     assert calls.count("a") == 5 and calls.count("b") == 5 and calls.count("c") == 3
     assert stats["a"]["n"] == 4 and stats["c"]["n"] == 2
     # The order rotates: the second timed round starts with 'b'.
     assert calls[3:6] == ["a", "b", "c"] and calls[6] == "b"
     with pytest.raises(ValueError):
-        bench.time_interleaved(fns, repeats=0, warmup=0)
+        timing.time_interleaved(fns, repeats=0, warmup=0)
 
 
 def test_module_timer_is_transparent_and_accounts_for_the_time(policy):
     cfg = policy.config
     policy.eval()
-    one = bench.synthetic_batch(cfg, 1, seed=3, with_action=False)
+    one = inputs.synthetic_batch(cfg, 1, seed=3, with_action=False)
     gen = lambda: torch.Generator().manual_seed(5)  # noqa: E731
     plain = policy.predict_action(one, sampler="ddim", num_inference_steps=3, generator=gen())
-    with bench.ModuleTimer(policy) as timer:
+    with measure.ModuleTimer(policy) as timer:
         timed = policy.predict_action(one, sampler="ddim", num_inference_steps=3, generator=gen())
     assert torch.equal(plain, timed)
     assert timer.calls["denoise"] == 3 and timer.calls["encode"] == 1 and timer.calls["backbone"] == 1
@@ -93,7 +94,7 @@ def test_module_timer_is_transparent_and_accounts_for_the_time(policy):
 
 def test_run_benchmarks_covers_every_variant(policy, tmp_path):
     cfg = policy.config
-    payload = bench.run_benchmarks(
+    payload = measure.run_benchmarks(
         cfg, what=["train", "predict", "points", "profile"], repeats=1, warmup=0, train_batches=[2],
         steps=[5, 3, 50], predict_batch=2, recompute_repeats=1, point_batches=[1], profile_batch=2,
         profile_steps=3, threads=1, out_dir=tmp_path, config_name="tiny", policy=policy,
@@ -119,14 +120,14 @@ def test_run_benchmarks_covers_every_variant(policy, tmp_path):
     assert 0.5 * train_profile["total_s"] < total < 1.2 * train_profile["total_s"]
     assert (tmp_path / "profile_tiny_train_b2_fp32.txt").is_file()
     out = tmp_path / "speed.json"
-    bench.write_json_atomic(out, payload)
+    measure.write_json_atomic(out, payload)
     assert json.loads(out.read_text())["meta"]["config_name"] == "tiny"
-    table = bench.format_table(payload)
+    table = measure.format_table(payload)
     assert "predict b1 ddpm-10 fp32 recompute" in table and "profile train b2 fp32" in table
 
 
 def test_memory_child_reports_peaks(policy):
-    result = bench.memory_child(policy.config.to_dict(), batch=2, precision="fp32", steps=1, device="cpu", threads=1)
+    result = measure.memory_child(policy.config.to_dict(), batch=2, precision="fp32", steps=1, device="cpu", threads=1)
     assert result["peak_rss_gib"] >= result["rss_before_step_gib"] > 0
     if result["step_peak_rss_gib"] is not None:  # Linux: the step's own high-water mark
         assert result["step_peak_rss_gib"] >= result["rss_before_step_gib"] * 0.9
@@ -138,11 +139,11 @@ def test_bench_config_and_cli():
     from patchalign.cli import build_parser
     from patchalign.configuration import PolicyConfig
 
-    assert bench.bench_config("rlbench") == PolicyConfig(backbone_weights="random")
-    assert bench.bench_config("metaworld").backbone_weights == "random"
+    assert inputs.bench_config("rlbench") == PolicyConfig(backbone_weights="random")
+    assert inputs.bench_config("metaworld").backbone_weights == "random"
     with pytest.raises(ValueError, match="rlbench"):
-        bench.bench_config("no-such-config")
+        inputs.bench_config("no-such-config")
     args = build_parser().parse_args(["bench", "--what", "train,points", "--train-batches", "8,32"])
-    assert args.func is bench.run_bench and args.what == ["train", "points"] and args.train_batches == [8, 32]
+    assert args.func is bench_app.run_bench and args.what == ["train", "points"] and args.train_batches == [8, 32]
     with pytest.raises(SystemExit):
         build_parser().parse_args(["bench", "--what", "train,nonsense"])

@@ -363,7 +363,7 @@ def test_load_instructions_reads_json_and_calvins_annotation_yaml(tmp_path):
 
 
 def test_cli_checks_the_dataset_dir_first(tmp_path):
-    from patchalign.eval.cli import main_eval_args, run_eval
+    from patchalign.apps.evaluate import main_eval_args, run_eval
 
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()

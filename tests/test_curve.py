@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from patchalign.eval.curve import mean_success, plot_curve, step_checkpoints
+from patchalign.apps.curve import mean_success, plot_curve, step_checkpoints
 from patchalign.train.checkpoint import STATE_NAME
 
 

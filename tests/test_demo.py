@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from patchalign.demo import STARTUP_SECONDS, plan_training_minutes
+from patchalign.apps.demo import STARTUP_SECONDS, plan_training_minutes
 
 
 def test_training_gets_what_the_evaluations_and_start_up_leave():

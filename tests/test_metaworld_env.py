@@ -62,7 +62,7 @@ def test_expert_class_names_follow_the_pattern_with_the_one_exception():
 def test_package_imports_without_touching_metaworld():
     # The CLI module is imported by `patchalign --help`; it must not pull in the simulator.
     code = (
-        "import argparse, sys, patchalign.benchmarks.metaworld.cli as cli, patchalign.benchmarks.metaworld.tasks; "
+        "import argparse, sys, patchalign.apps.collect as cli, patchalign.benchmarks.metaworld.tasks; "
         "cli.register(argparse.ArgumentParser().add_subparsers()); "
         "print('metaworld' in sys.modules, 'mujoco' in sys.modules)"
     )

@@ -54,7 +54,7 @@ def test_the_oracle_command_reports_the_ceiling_of_a_preset(tmp_path):
 
 
 def test_the_oracle_command_refuses_a_checkpoint_and_other_benchmarks():
-    from patchalign.eval.cli import main_eval_args, run_eval
+    from patchalign.apps.evaluate import main_eval_args, run_eval
 
     with pytest.raises(SystemExit, match="no --checkpoint"):
         run_eval(main_eval_args(["--oracle", "--checkpoint", "x", "--tasks", "reach-v3"]))
@@ -68,7 +68,7 @@ def test_the_oracle_command_refuses_a_checkpoint_and_other_benchmarks():
 def test_eval_keeps_each_benchmarks_protocol_episode_count_unless_told(monkeypatch, tmp_path, benchmark, field):
     """``--episodes`` omitted: RLBench and CALVIN keep their configs' 25 (the paper's protocol)."""
     import patchalign.benchmarks.calvin.evaluate as calvin
-    import patchalign.eval.cli as cli
+    import patchalign.apps.evaluate as cli
     import patchalign.benchmarks.rlbench.evaluate as rlbench
 
     seen = []

@@ -100,7 +100,7 @@ def _write_metrics(run_dir: Path, model_values: list[float], hold_still: float, 
 
 def test_validation_plot_reads_and_draws_the_trivial_references(tmp_path):
     pytest.importorskip("matplotlib")
-    from patchalign.eval.ablate import plot, validation_curves
+    from patchalign.apps.ablate import plot, validation_curves
 
     run = tmp_path / "patchalign" / "seed0"
     _write_metrics(run, [5.0, 3.0], hold_still=4.0, constant_velocity=6.0)

@@ -9,7 +9,7 @@ from PIL import Image
 
 from conftest import tiny_config
 from patchalign.data import EpisodeStore, make_synthetic_store
-from patchalign.eval import viz
+from patchalign.apps import viz
 from patchalign.policy import PatchAlignPolicy
 
 # The synthetic scenes: a table at z = 0 spanning |x| <= 0.45, |y| <= 0.5, gripper below 0.4 m.

@@ -16,15 +16,15 @@ import sys
 
 # Modules that contribute sub-commands, in the order ``--help`` lists them.
 _COMMAND_MODULES = (
-    "patchalign.benchmarks.metaworld.cli",  # collect metaworld
-    "patchalign.benchmarks.convert",  # convert rlbench-packaged | rlbench-raw | calvin
-    "patchalign.train.cli",  # train, cache-features
-    "patchalign.eval.cli",  # eval
-    "patchalign.eval.ablate",  # ablate
-    "patchalign.eval.curve",  # curve
-    "patchalign.eval.viz",  # viz
-    "patchalign.bench",  # bench
-    "patchalign.demo",  # demo
+    "patchalign.apps.collect",  # collect metaworld
+    "patchalign.apps.convert",  # convert rlbench-packaged | rlbench-raw | calvin
+    "patchalign.apps.train",  # train, cache-features
+    "patchalign.apps.evaluate",  # eval
+    "patchalign.apps.ablate",  # ablate
+    "patchalign.apps.curve",  # curve
+    "patchalign.apps.viz",  # viz
+    "patchalign.apps.bench",  # bench
+    "patchalign.apps.demo",  # demo
 )
 
 

@@ -6,7 +6,7 @@ benchmark a sample came from. The converters: :mod:`patchalign.benchmarks.rlbenc
 (3D Diffuser Actor's packaged ``.dat`` demos and raw RLBench demos -> keyframe episodes) and
 :mod:`patchalign.benchmarks.calvin.format` (CALVIN's per-frame ``.npz`` + language segments ->
 one dense episode per segment); the keyframe rule is :mod:`patchalign.benchmarks.keyframes`;
-the command is ``patchalign convert`` (:mod:`patchalign.benchmarks.convert`).
+the command is ``patchalign convert`` (:mod:`patchalign.apps.convert`).
 
 The benchmarks ship pickles (RLBench's ``Demo`` objects, 3DDA's tensors, CALVIN's annotation
 ``.npy``), and unpickling runs whatever a file names. :func:`restricted_loads` only resolves an

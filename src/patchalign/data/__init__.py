@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import importlib
 
-# Names are resolved on first use: the command-line parser imports ``patchalign.benchmarks.convert``
+# Names are resolved on first use: the command-line parser imports ``patchalign.apps.convert``
 # (and with it this package), and importing torch and zarr here made ``patchalign --help`` slow.
 _LAZY = {
     "RandomRescale": "augment", "random_rescale": "augment", "rescale_rgb_pcd": "augment",

@@ -33,6 +33,7 @@ from typing import Any
 
 from patchalign.atomic import write_json_atomic
 from patchalign.benchmarks.report import population_std
+from patchalign.train.run_metrics import TRIVIAL_LINES, validation_curves
 from patchalign.train.variant import train_variant
 
 log = logging.getLogger(__name__)
@@ -131,26 +132,6 @@ def table1(results: dict[str, Any]) -> str:
 
 # Trivial-predictor references drawn beside the validation curves: (metrics.jsonl name, label,
 # line style). Their errors depend on the data only, so runs on the same split share one line.
-TRIVIAL_LINES = (("hold_still", "hold still (trivial)", "--"), ("constant_velocity", "constant velocity (trivial)", ":"))
-
-
-def validation_curves(run_dir: Path, metric: str = "position_error_cm") -> dict[str, tuple[list[int], list[float]]]:
-    """``{"model" | <trivial predictor>: (steps, values)}`` of ``val/<metric>`` and
-    ``val/<predictor>/<metric>`` in a run's ``metrics.jsonl`` (absent keys are left out)."""
-    keys = {"model": f"val/{metric}", **{name: f"val/{name}/{metric}" for name, _, _ in TRIVIAL_LINES}}
-    curves: dict[str, tuple[list[int], list[float]]] = {}
-    path = run_dir / "metrics.jsonl"
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            row = json.loads(line)
-            for name, key in keys.items():
-                if key in row:
-                    steps, values = curves.setdefault(name, ([], []))
-                    steps.append(row["step"])
-                    values.append(row[key])
-    return curves
-
-
 def plot(results: dict[str, Any], run_dirs: dict[str, dict[int, Path]], out: Path) -> None:
     import matplotlib
 

@@ -1,38 +1,9 @@
-"""``patchalign bench``: what a training step, a prediction and the point ops cost (issue 7).
-
-    patchalign bench [--config rlbench|metaworld|smoke|FILE.json] [--what train,predict,points,memory,profile]
-                     [--repeats N] [--warmup N] [--threads 2] [--out benchmarks/results/speed.json]
-
-Measures, on synthetic inputs at a policy configuration (default: the paper's RLBench setup,
-``PolicyConfig()`` with random CLIP weights — 256² images, C = 120, 100 DDPM steps, nhist 3,
-one camera, keypose):
-
-- ``train``: one optimiser step (forward + backward + Adam) per batch size, fp32 and bf16
-  autocast, on the full model and with precomputed frozen backbone features (what the feature
-  cache of ``patchalign.train.feature_cache`` removes from a step);
-- ``predict``: ``predict_action`` latency at batch 1 for the full DDPM chain and DDIM at fewer
-  steps, fp32 and bf16; the full chain with ``reuse_context=False`` (the scene re-encoded at
-  every step: what encoding once saves); the encoding and one denoising step alone; batched
-  prediction (per-sample latency at B > 1);
-- ``points``: the geometry calls of the policy (random subset, FPS 4096 -> 1024 centers,
-  kNN k = 32, patch -> nearest center, context FPS), library and pure-torch backends;
-- ``memory``: peak RSS of a training step, one fresh subprocess per batch size
-  (``ru_maxrss``, and the high-water mark of the step alone), plus CUDA peak memory on a GPU;
-- ``profile``: wall time per module (backbone, pyramid, regions, fusion, language, expert
-  context, denoising, backward, optimiser) of one training step and of predictions, and
-  torch.profiler's top-op tables.
-
-Every figure is the median of ``--repeats`` runs after ``--warmup`` runs. Variants that are
-compared run interleaved (one call of each per round, the order rotating), so load from other
-users of a shared CPU falls on all of them alike; the 1-minute load average is recorded with
-each group. Compare rows of one run, as ratios. Results: a table on stdout and JSON (written
-atomically) at ``--out``.
-"""
+"""The speed and memory measurements of ``patchalign bench`` (see its docstring), the results
+table, and the memory child process (``python -m patchalign.speed.measure --memory-child``)."""
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
@@ -41,11 +12,23 @@ import statistics
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 from patchalign import atomic
+
+from patchalign.speed.inputs import (
+    PRECISIONS,
+    autocast,
+    make_optimizer,
+    synthetic_batch,
+    train_step,
+    with_backbone_features,
+)
+from patchalign.speed.timing import Timing, load_average, time_group
+
+WHATS = ("train", "predict", "points", "memory", "profile")
 
 if TYPE_CHECKING:  # heavy imports stay inside functions (``patchalign --help`` must be fast)
     import torch
@@ -53,10 +36,6 @@ if TYPE_CHECKING:  # heavy imports stay inside functions (``patchalign --help`` 
     from patchalign.configuration import PolicyConfig
     from patchalign.policy.modeling import PatchAlignPolicy
 
-WHATS = ("train", "predict", "points", "memory", "profile")
-NAMED_CONFIGS = ("rlbench", "metaworld", "smoke")
-PRECISIONS = ("fp32", "bf16")
-DEFAULT_OUT = Path("benchmarks/results/speed.json")
 
 # 3D Diffuser Actor's public code at the paper's RLBench configuration on this machine class
 # (shared/spec/performance.md), in seconds / GiB, and the targets of issue 7.
@@ -65,204 +44,6 @@ BASELINE_3DDA = {
     "predict_ddpm100_b1_s": 1.97, "predict_ddpm100_b1_bf16_s": 2.27, "peak_rss_b16_gib": 2.7,
 }
 TARGETS = {"train_b8_fp32_s": 0.70, "train_b16_fp32_s": 1.5, "train_b8_bf16_s": 0.5, "predict_b1_s": 0.2}
-
-
-# --------------------------------------------------------------------------- configurations
-def bench_config(name: str) -> "PolicyConfig":
-    """The policy configuration a benchmark runs at (always with random CLIP weights).
-
-    ``rlbench``: ``PolicyConfig()`` defaults (the paper's single-view RLBench setup);
-    ``metaworld`` / ``smoke``: the model section of that training preset; a path: a JSON file
-    holding a PolicyConfig dict or a TrainConfig (its ``model`` section is used).
-    """
-    from patchalign.configuration import PolicyConfig
-
-    if name == "rlbench":
-        return PolicyConfig(backbone_weights="random")
-    if name in ("metaworld", "smoke"):
-        from patchalign.train.config import load_preset
-
-        preset = "metaworld_cpu" if name == "metaworld" else "smoke"
-        return load_preset(preset).model.replace(backbone_weights="random")
-    path = Path(name)
-    if not path.is_file():
-        raise ValueError(f"--config must be one of {NAMED_CONFIGS} or a JSON file; {name!r} is neither")
-    data = json.loads(path.read_text())
-    data.pop("_comment", None)
-    if "model" in data and isinstance(data["model"], dict):
-        data = data["model"]
-    return PolicyConfig.from_dict({**data, "backbone_weights": "random"})
-
-
-# --------------------------------------------------------------------------- synthetic inputs
-def synthetic_batch(config: "PolicyConfig", batch: int, *, seed: int = 0, with_action: bool = True,
-                    holes: float = 0.05) -> dict[str, Any]:
-    """A well-formed batch for ``config`` (docs/contracts.md layout) on a synthetic table scene.
-
-    The XYZ image is a table plane inside the workspace box with two raised boxes per image and
-    ``holes`` of the pixels set to NaN (missing depth), so point sampling, FPS and the
-    patch-to-region assignment see a realistic, non-uniform cloud. Poses lie inside the box.
-
-    Returns:
-        ``rgb (B, ncam, 3, H, W)`` in [0, 1], ``pcd (B, ncam, 3, H, W)`` metres,
-        ``instruction`` B strings, ``gripper_history (B, nhist, 8)``, and ``action (B, L, 8)``
-        if ``with_action`` (xyz, unit quaternion xyzw, openness).
-    """
-    import torch
-
-    if batch < 1:
-        raise ValueError(f"batch must be >= 1, got {batch}")
-    g = torch.Generator().manual_seed(seed)
-    size, ncam = config.image_size, config.num_cameras
-    lo, hi = torch.tensor(config.workspace_lower), torch.tensor(config.workspace_upper)
-    inner_lo, inner_hi = lo + 0.15 * (hi - lo), hi - 0.15 * (hi - lo)  # stay clear of the box walls
-    v, u = torch.meshgrid(torch.linspace(0, 1, size), torch.linspace(0, 1, size), indexing="ij")
-    pcd = torch.empty(batch, ncam, 3, size, size)
-    table = inner_lo[2] + 0.1 * (inner_hi[2] - inner_lo[2])
-    for b in range(batch):
-        for c in range(ncam):
-            height = torch.zeros(size, size)
-            for _ in range(2):
-                cx, cy = (torch.rand(2, generator=g) * 0.6 + 0.2).tolist()
-                box = ((u - cx).abs() < 0.1) & ((v - cy).abs() < 0.1)
-                height = torch.where(box, torch.full_like(height, 0.3 * float(inner_hi[2] - table)), height)
-            pcd[b, c, 0] = inner_lo[0] + u * (inner_hi[0] - inner_lo[0])
-            pcd[b, c, 1] = inner_lo[1] + v * (inner_hi[1] - inner_lo[1])
-            pcd[b, c, 2] = table + height
-    pcd = pcd.masked_fill(torch.rand(batch, ncam, 1, size, size, generator=g) < holes, float("nan"))
-
-    def poses(n: int) -> torch.Tensor:
-        xyz = inner_lo + torch.rand(batch, n, 3, generator=g) * (inner_hi - inner_lo)
-        quat = torch.nn.functional.normalize(torch.randn(batch, n, 4, generator=g), dim=-1)
-        openness = (torch.rand(batch, n, 1, generator=g) > 0.5).float()
-        return torch.cat([xyz, quat, openness], dim=-1)
-
-    colours = ("red", "blue", "green", "yellow", "purple", "orange", "cyan", "white")
-    out: dict[str, Any] = {
-        "rgb": torch.rand(batch, ncam, 3, size, size, generator=g),
-        "pcd": pcd,
-        "instruction": [f"put the {colours[i % len(colours)]} block in the drawer" for i in range(batch)],
-        "gripper_history": poses(config.num_history),
-    }
-    if with_action:
-        out["action"] = poses(config.horizon)
-    return out
-
-
-def with_backbone_features(policy: "PatchAlignPolicy", batch: dict[str, Any]) -> dict[str, Any]:
-    """A copy of ``batch`` holding ``backbone_features {level: (B, ncam, C_l, h_l, w_l)}``:
-    the frozen CLIP outputs a feature cache would supply (computed here once)."""
-    import torch
-
-    rgb = batch["rgb"]
-    with torch.no_grad():
-        features = policy.vision.backbone_features(rgb.flatten(0, 1))
-    return {**batch, "backbone_features": {k: v.unflatten(0, rgb.shape[:2]) for k, v in features.items()}}
-
-
-# --------------------------------------------------------------------------- timing
-@dataclass
-class Timing:
-    """Statistics of one measured variant (seconds; CPU time summed over the process's threads)."""
-
-    group: str
-    name: str
-    median_s: float
-    p25_s: float
-    p75_s: float
-    min_s: float
-    cpu_median_s: float
-    repeats: int
-    params: dict[str, Any] = field(default_factory=dict)
-    load: tuple[float, float] = (0.0, 0.0)
-    """1-minute load average at the start and end of the group."""
-
-
-def load_average() -> float:
-    try:
-        return round(os.getloadavg()[0], 2)
-    except OSError:  # not available on every platform
-        return float("nan")
-
-
-def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int,
-                     repeats_of: dict[str, int] | None = None) -> dict[str, dict[str, float]]:
-    """Wall and CPU time of each function: ``{name: {median, p25, p75, min, cpu_median, n}}``.
-
-    The variants run round-robin (the order rotating every round) so that a burst of load on a
-    shared machine falls on all of them alike. ``repeats_of`` lowers the count of slow variants
-    (they then take part in the first rounds only).
-    """
-    if repeats < 1 or warmup < 0:
-        raise ValueError(f"need repeats >= 1 and warmup >= 0, got {repeats}, {warmup}")
-    names = list(fns)
-    wanted = {n: max(1, min(repeats, (repeats_of or {}).get(n, repeats))) for n in names}
-    for _ in range(warmup):
-        for n in names:
-            fns[n]()
-    wall: dict[str, list[float]] = {n: [] for n in names}
-    cpu: dict[str, list[float]] = {n: [] for n in names}
-    for r in range(repeats):
-        order = names[r % len(names):] + names[: r % len(names)]
-        for n in order:
-            if len(wall[n]) >= wanted[n]:
-                continue
-            c0, t0 = time.process_time(), time.perf_counter()
-            fns[n]()
-            wall[n].append(time.perf_counter() - t0)
-            cpu[n].append(time.process_time() - c0)
-    out = {}
-    for n in names:
-        values = sorted(wall[n])
-        q25, q75 = (statistics.quantiles(values, n=4)[::2] if len(values) > 1 else (values[0], values[0]))
-        out[n] = dict(median=statistics.median(values), p25=q25, p75=q75, min=values[0],
-                      cpu_median=statistics.median(cpu[n]), n=len(values))
-    return out
-
-
-def _group(group: str, fns: dict[str, Callable[[], object]], params: dict[str, dict[str, Any]],
-           repeats: int, warmup: int, repeats_of: dict[str, int] | None = None,
-           echo: bool = True) -> list[Timing]:
-    start = load_average()
-    stats = time_interleaved(fns, repeats, warmup, repeats_of)
-    load = (start, load_average())
-    rows = []
-    for name, s in stats.items():
-        rows.append(Timing(group, name, s["median"], s["p25"], s["p75"], s["min"], s["cpu_median"], s["n"],
-                           params.get(name, {}), load))
-        if echo:
-            print(f"  {group:9s} {name:34s} {s['median']:9.3f} s  [{s['p25']:.3f}, {s['p75']:.3f}]  "
-                  f"cpu {s['cpu_median']:.3f} s  n={s['n']}  load {load[0]}->{load[1]}", flush=True)
-    return rows
-
-
-def autocast(precision: str):
-    """bf16 autocast on CPU (or CUDA), or nothing for fp32."""
-    import torch
-
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    if precision == "bf16":
-        return torch.autocast(device_type="cpu", dtype=torch.bfloat16)
-    return contextlib.nullcontext()
-
-
-def train_step(policy: "PatchAlignPolicy", optimizer: "torch.optim.Optimizer", batch: dict[str, Any],
-               precision: str) -> float:
-    """One optimiser step (forward, backward, Adam); returns the loss."""
-    optimizer.zero_grad(set_to_none=True)
-    with autocast(precision):
-        loss = policy.compute_loss(batch)
-    loss.backward()
-    optimizer.step()
-    return float(loss.detach())
-
-
-def make_optimizer(policy: "PatchAlignPolicy") -> "torch.optim.Optimizer":
-    import torch
-
-    # Adam lr 1e-4 as in the paper; the cost of a step does not depend on the values.
-    return torch.optim.Adam(policy.trainable_parameters(), lr=1e-4)
 
 
 # --------------------------------------------------------------------------- benchmarks
@@ -283,7 +64,7 @@ def bench_train(policy: "PatchAlignPolicy", config: "PolicyConfig", *, batches: 
                 inputs = feature_data if use_cache else data
                 fns[name] = lambda inputs=inputs, precision=precision: train_step(policy, optimizer, inputs, precision)
                 params[name] = dict(batch=b, precision=precision, feature_cache=use_cache)
-        rows += _group("train", fns, params, repeats, warmup)
+        rows += time_group("train", fns, params, repeats, warmup)
     return rows
 
 
@@ -322,7 +103,7 @@ def bench_predict(policy: "PatchAlignPolicy", config: "PolicyConfig", *, steps: 
             name = f"predict b1 {sampler}-{k} {precision}"
             fns[name] = lambda s=sampler, k=k, p=precision: _predict(policy, one, s, k, p)
             params[name] = dict(batch=1, sampler=sampler, steps=k, precision=precision, reuse_context=True)
-    rows += _group("predict", fns, params, repeats, warmup)
+    rows += time_group("predict", fns, params, repeats, warmup)
 
     # What encoding the scene once saves: the same chain re-encoding it at every step.
     if recompute_repeats > 0:
@@ -332,7 +113,7 @@ def bench_predict(policy: "PatchAlignPolicy", config: "PolicyConfig", *, steps: 
         params = {n: dict(batch=1, sampler="ddpm", steps=full, precision="fp32", reuse_context="recompute" not in n)
                   for n in fns}
         # No warm-up: the predict group above has just run this code.
-        rows += _group("reuse", fns, params, recompute_repeats, 0)
+        rows += time_group("reuse", fns, params, recompute_repeats, 0)
 
     # The two parts of a prediction: the observation encoding and one denoising step.
     with torch.no_grad():
@@ -354,7 +135,7 @@ def bench_predict(policy: "PatchAlignPolicy", config: "PolicyConfig", *, steps: 
         fns[f"denoise step b1 {precision}"] = lambda p=precision: denoise(p)
         params[f"encode b1 {precision}"] = dict(batch=1, precision=precision)
         params[f"denoise step b1 {precision}"] = dict(batch=1, precision=precision)
-    rows += _group("parts", fns, params, repeats, warmup)
+    rows += time_group("parts", fns, params, repeats, warmup)
 
     # Several environments at once: per-sample latency at B = batched.
     if batched > 1:
@@ -367,7 +148,7 @@ def bench_predict(policy: "PatchAlignPolicy", config: "PolicyConfig", *, steps: 
                 name = f"predict b{b} {sampler}-{n_steps} fp32"
                 fns[name] = lambda s=sampler, n=n_steps, d=data: _predict(policy, d, s, n, "fp32")
                 params[name] = dict(batch=b, sampler=sampler, steps=n_steps, precision="fp32", reuse_context=True)
-        rows += _group("batched", fns, params, max(1, min(repeats, 5)), min(warmup, 1))
+        rows += time_group("batched", fns, params, max(1, min(repeats, 5)), min(warmup, 1))
     return rows
 
 
@@ -436,7 +217,7 @@ def bench_points(config: "PolicyConfig", *, batches: list[int], repeats: int, wa
             fns[f"context fps b{b} {patch_xyz.shape[1]}->{n_context} start=any (policy)"] = \
                 lambda: farthest_point_sample(patch_xyz, n_context, valid=patch_valid, start="any")
         params = {n: dict(batch=b) for n in fns}
-        rows += _group("points", fns, params, repeats, warmup)
+        rows += time_group("points", fns, params, repeats, warmup)
         # The backends may break exact distance ties differently (the synthetic table is a grid, so
         # ties are common); what must agree is the FPS objective: every exact FPS is a
         # 2-approximation of the optimal k-center radius, so two of them are within 2x.
@@ -563,7 +344,7 @@ def bench_memory(config: "PolicyConfig", *, batches: list[int], precision: str =
                 print(f"  memory    batch {b}: skipped (extrapolated {predicted:.1f} GiB, "
                       f"{available / gib:.1f} GiB available)", flush=True)
                 continue
-        cmd = [sys.executable, "-m", "patchalign.bench", "--memory-child", json.dumps(config.to_dict()),
+        cmd = [sys.executable, "-m", "patchalign.speed.measure", "--memory-child", json.dumps(config.to_dict()),
                "--batch", str(b), "--precision", precision, "--device", device, "--threads", str(threads)]
         load0 = load_average()
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
@@ -816,30 +597,10 @@ def format_table(payload: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-    if not values or any(v < 1 for v in values):
-        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
-    return values
-
-
-def _choice_list(choices: tuple[str, ...]) -> Callable[[str], list[str]]:
-    def parse(text: str) -> list[str]:
-        values = [v.strip() for v in text.split(",") if v.strip()]
-        bad = [v for v in values if v not in choices]
-        if bad or not values:
-            raise argparse.ArgumentTypeError(f"unknown value(s) {bad or text!r}; choose from {','.join(choices)}")
-        return values
-    return parse
-
-
 # --------------------------------------------------------------------------- entry points
 def source_state() -> dict[str, Any]:
     """The commit and the locally modified files of the source tree measured (read-only git)."""
-    root = Path(__file__).resolve().parents[2]
+    root = Path(__file__).resolve().parents[3]
     state: dict[str, Any] = {}
     for key, cmd in (("commit", ["git", "rev-parse", "HEAD"]),
                      ("modified", ["git", "status", "--short", "--", "src"])):
@@ -920,65 +681,8 @@ def run_benchmarks(config: "PolicyConfig", *, what: list[str], repeats: int = 5,
     return payload
 
 
-def run_bench(args: argparse.Namespace) -> int:
-    config = bench_config(args.config)
-    name = Path(args.config).stem
-    if getattr(args, "fusion", None):
-        # e.g. "baseline": the 3D Diffuser Actor architecture itself, for a like-for-like comparison
-        config = config.replace(fusion=args.fusion)
-        name = f"{name}-{args.fusion}"
-    out = Path(args.out)
-    payload = run_benchmarks(
-        config, what=args.what, repeats=args.repeats, warmup=args.warmup, train_batches=args.train_batches,
-        precisions=args.precisions, steps=args.steps, predict_batch=args.predict_batch,
-        recompute_repeats=args.recompute_repeats, point_batches=args.point_batches,
-        memory_batches=args.memory_batches, profile_batch=args.profile_batch, profile_steps=args.profile_steps,
-        threads=args.threads, out_dir=out.parent, config_name=name, force_memory=args.force_memory,
-        compile_policy=args.compile,
-    )
-    print()
-    print(format_table(payload))
-    write_json_atomic(out, payload)
-    print(f"\nwrote {out}")
-    return 0
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default="rlbench",
-                        help=f"policy configuration: {', '.join(NAMED_CONFIGS)} or a PolicyConfig/TrainConfig JSON "
-                             "(backbone weights are always random)")
-    parser.add_argument("--fusion", help="override the configuration's fusion variant (e.g. baseline = 3DDA)")
-    parser.add_argument("--what", type=_choice_list(WHATS), default=["train", "predict", "points", "memory"],
-                        help=f"comma-separated subset of {','.join(WHATS)} (default: train,predict,points,memory)")
-    parser.add_argument("--repeats", type=int, default=5, help="timed runs per variant (median reported)")
-    parser.add_argument("--warmup", type=int, default=1, help="untimed runs per variant first")
-    parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
-    parser.add_argument("--train-batches", type=_int_list, default=[8, 32])
-    parser.add_argument("--precisions", type=_choice_list(PRECISIONS), default=list(PRECISIONS))
-    parser.add_argument("--steps", type=_int_list, default=[50, 25, 10, 5], help="DDIM step counts")
-    parser.add_argument("--predict-batch", type=int, default=8, help="batch of the batched-prediction rows (1: none)")
-    parser.add_argument("--recompute-repeats", type=int, default=3,
-                        help="runs of the reuse_context=False chain (slow: it re-encodes at every step; 0: skip)")
-    parser.add_argument("--point-batches", type=_int_list, default=[1, 8])
-    parser.add_argument("--memory-batches", type=_int_list, default=[16, 160])
-    parser.add_argument("--force-memory", action="store_true",
-                        help="run every memory batch even if it is predicted not to fit in available memory")
-    parser.add_argument("--compile", action="store_true",
-                        help="torch.compile the policy (backbone, expert) before the prediction rows (PatchAlignPolicy.compile_parts)")
-    parser.add_argument("--profile-batch", type=int, default=8)
-    parser.add_argument("--profile-steps", type=int, default=10, help="DDIM steps of the profiled/batched prediction")
-    parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON results (profile tables go beside it)")
-
-
-def register(subparsers) -> None:
-    parser = subparsers.add_parser("bench", help="time training steps, predictions, point ops and memory",
-                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    parser.set_defaults(func=run_bench)
-
-
 def _child_main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m patchalign.bench")
+    parser = argparse.ArgumentParser(prog="python -m patchalign.speed.measure")
     parser.add_argument("--memory-child", required=True, help="PolicyConfig as JSON")
     parser.add_argument("--batch", type=int, required=True)
     parser.add_argument("--precision", choices=PRECISIONS, default="fp32")

@@ -52,7 +52,7 @@ def mean_success(results: dict[str, Any]) -> float:
 
 
 def run_curve(args: argparse.Namespace) -> int:
-    from patchalign.eval.ablate import validation_curves
+    from patchalign.train.run_metrics import validation_curves
     from patchalign.benchmarks.metaworld.evaluate import evaluate_metaworld
     from patchalign.benchmarks.report import write_report
 
@@ -103,7 +103,7 @@ def plot_curve(curve: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from patchalign.eval.ablate import TRIVIAL_LINES
+    from patchalign.train.run_metrics import TRIVIAL_LINES
 
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
     references: dict[str, set[float]] = {}
