@@ -282,20 +282,11 @@ def evaluate_task(
         raise ValueError("videos > 0 needs a video_dir")
     if video_format not in ("gif", "mp4"):
         raise ValueError(f"video_format must be 'gif' or 'mp4', got {video_format!r}")
-    # Validate the execution settings once, here, rather than in every worker.
-    RolloutConfig(nhist=nhist, horizon=horizon, replan_every=replan_every,
-                  steps_per_waypoint=steps_per_waypoint, max_steps=max_steps, device=device)
-    job = _EpisodeJob(
-        task=task,
-        nhist=nhist,
-        horizon=horizon,
-        replan_every=replan_every,
-        max_steps=max_steps,
-        steps_per_waypoint=steps_per_waypoint,
-        env_config=env_config or EnvConfig(),
-        controller=controller or PositionController(),
-        device=device,
-    )
+    # Validated once, here, rather than in every worker.
+    config = RolloutConfig(nhist=nhist, horizon=horizon, replan_every=replan_every,
+                           steps_per_waypoint=steps_per_waypoint, max_steps=max_steps, device=device)
+    job = _EpisodeJob(task=task, config=config, env_config=env_config or EnvConfig(),
+                      controller=controller or PositionController())
     seeds = [episode_seed("eval", seed, i) for i in range(episodes)]
     record = [i < videos for i in range(episodes)]
     if workers == 1:
@@ -321,30 +312,15 @@ class _EpisodeJob:
     """Everything a worker needs to run episodes of one task (picklable)."""
 
     task: str
-    nhist: int
-    horizon: int
-    replan_every: int
-    max_steps: int
-    steps_per_waypoint: int
+    config: RolloutConfig
     env_config: EnvConfig
     controller: PositionController
-    device: str
 
     def run(self, env: MetaWorldEnv, predictor: Predictor, seed: int, record_video: bool) -> dict[str, Any]:
-        return run_episode(
-            self.task,
-            predictor,
-            seed=seed,
-            nhist=self.nhist,
-            horizon=self.horizon,
-            replan_every=self.replan_every,
-            max_steps=self.max_steps,
-            record_video=record_video,
-            steps_per_waypoint=self.steps_per_waypoint,
-            controller=self.controller,
-            env=env,
-            device=self.device,
-        )
+        if env.task != self.task:
+            raise ValueError(f"the env given is for task {env.task!r}, not {self.task!r}")
+        return _run(env, predictor, seed=seed, config=self.config, controller=self.controller,
+                    record_video=record_video)
 
 
 def _progress(total: int, task: str, enabled: bool) -> Any:
@@ -358,7 +334,7 @@ def _evaluate_here(
 ) -> list[dict[str, Any]]:
     predictor = factory()
     results = []
-    with job.env_config.make(job.task, max_steps=job.max_steps) as env, _progress(len(seeds), job.task, progress) as bar:
+    with job.env_config.make(job.task, max_steps=job.config.max_steps) as env, _progress(len(seeds), job.task, progress) as bar:
         for env_seed, rec in zip(seeds, record):
             results.append(job.run(env, predictor, env_seed, rec))
             bar.update(1)
@@ -380,7 +356,7 @@ def _init_worker(factory: Callable[[], Predictor], job: _EpisodeJob, torch_threa
         torch.set_num_threads(torch_threads)
     _WORKER["job"] = job
     _WORKER["predictor"] = factory()
-    _WORKER["env"] = job.env_config.make(job.task, max_steps=job.max_steps)
+    _WORKER["env"] = job.env_config.make(job.task, max_steps=job.config.max_steps)
 
 
 def _worker_episode(env_seed: int, record_video: bool) -> dict[str, Any]:
