@@ -119,8 +119,8 @@ class PolicyConfig:
     pointnet_checkpoint_chunks: int = 8
     """Training only: run the region PointNet over this many chunks of groups, each under
     activation checkpointing (exact: groups are independent). Its (B, K, M, 128) activations
-    are most of a step's memory: batch-16 peak 4.69 -> 2.91 GiB on CPU and no slower there
-    (BENCHMARKS.md). 0 or 1 = off (a GPU with memory to spare saves the recomputation)."""
+    are most of a step's memory, and recomputing them costs little on CPU (BENCHMARKS.md,
+    memory). 0 or 1 = off (a GPU with memory to spare saves the recomputation)."""
     region_min_z: float | None = None
     """World height (m) at or below which points are left out of the point branch (the region
     FPS/kNN/PointNet, and patch-grid windows): e.g. just above a table top, so that the 3D tokens

@@ -1,4 +1,4 @@
-"""``patchalign bench``: what a training step, a prediction and the point ops cost (issue 7).
+"""``patchalign bench``: what a training step, a prediction and the point ops cost.
 
     patchalign bench [--config rlbench|metaworld|smoke|FILE.json] [--what train,predict,points,memory,profile]
                      [--repeats N] [--warmup N] [--threads 2] [--out benchmarks/results/speed.json]

@@ -11,8 +11,7 @@ Choices, and why:
 
 - One render pass gives both colour and depth (``mjr_readPixels`` reads the
   two buffers of the same frame). ``mujoco.Renderer`` needs a second pass
-  for depth; reading both at once halves the cost of a frame (measured about
-  10 ms instead of 20 ms at 128x128 on one CPU core with EGL).
+  for depth; reading both at once halves the cost of a frame.
 - The depth buffer is read in reversed-z mode (``mjDEPTH_ZEROFAR``, the
   mode ``mujoco.Renderer`` uses too), which keeps float32 precision over the
   whole range; :func:`_zbuffer_to_depth` undoes the projection in float64.

@@ -145,10 +145,9 @@ _REQUIRED_ATTRS: dict[str, type | tuple[type, ...]] = {
 
 
 def _compressor(dtype: np.dtype) -> BloscCodec:
-    # Decode speed is what training pays for, on every sample. Images (uint8):
-    # zstd, ~0.3 ms to decode a 256x256 RGB frame and 2-3x smaller than lz4.
-    # Floats (pcd, depth, poses): lz4 with byte shuffle decodes ~3x faster
-    # than zstd (0.16 vs 0.5 ms per 256x256 xyz frame) for ~20% more disk.
+    # Decode speed is what training pays for, on every sample. Images (uint8): zstd,
+    # fast to decode and much smaller than lz4. Floats (pcd, depth, poses): lz4 with
+    # byte shuffle, which decodes faster than zstd for a little more disk.
     if dtype.itemsize == 1:
         return BloscCodec(cname="zstd", clevel=3, shuffle="noshuffle", typesize=1)
     return BloscCodec(cname="lz4", clevel=5, shuffle="shuffle", typesize=dtype.itemsize)
@@ -197,7 +196,7 @@ class _EpisodeHandle:
         """Whether ``name`` has exactly the chunk layout and codecs this module writes.
 
         Then a chunk is one blosc frame of one (frame, camera) slice, and
-        reading the file and decompressing it is ~10x faster than a trip
+        reading the file and decompressing it is much faster than a trip
         through zarr's async machinery (which dominates small reads).
         """
         if name not in self._direct:

@@ -201,7 +201,7 @@ def farthest_point_sample(
         start: "first" (deterministic: the first valid point), "random"
             (a valid point drawn with ``generator``) or "any" (deterministic,
             but the start is left to the backend: on CPU with fpsample this
-            runs its bucket/k-d-tree FPS, exact FPS ~3-4x faster than
+            runs its bucket/k-d-tree FPS, exact FPS and faster than
             ``fps_sampling``, starting from a point of its own choosing;
             elsewhere it is "first"). The policy uses "any": it needs an
             exact, deterministic FPS, not a particular first point.
@@ -245,7 +245,7 @@ def _fps_torch(xyz: torch.Tensor, k: int, mask: torch.Tensor, start_idx: torch.T
     Keeps, for every point, its squared distance to the nearest chosen point
     and picks the argmax. Coordinates are stored as (B, 3, N) so each
     per-axis difference is a contiguous row, and every step writes into
-    preallocated buffers: on CPU this is 2-3x faster than the naive version.
+    preallocated buffers, which is what makes it fast on CPU (BENCHMARKS.md, point ops).
     """
     batch, n, _ = xyz.shape
     dtype = _work_dtype(xyz)
@@ -284,7 +284,7 @@ def _fps_torch(xyz: torch.Tensor, k: int, mask: torch.Tensor, start_idx: torch.T
 def _fps_fpsample(xyz: torch.Tensor, k: int, mask: torch.Tensor, start_idx: torch.Tensor) -> torch.Tensor:
     """FPS with ``fpsample.fps_sampling`` (exact, float32), one cloud at a time.
 
-    ``fpsample.bucket_fps_kdline_sampling`` is about 2-3x faster and also
+    ``fpsample.bucket_fps_kdline_sampling`` is faster and also
     exact FPS, but (fpsample 1.0.2) it does not start at ``start_idx``: the
     index is taken in its internal k-d ordering, so it starts at some other
     point and cannot reproduce the documented start. It is therefore not used.
@@ -388,8 +388,8 @@ def k_nearest(
         valid: optional (B, N) bool mask of usable points.
         backend: "torch" (exact brute force in blocks, CPU or CUDA), "kdtree"
             (SciPy ``cKDTree``, CPU, float64 distances), or "auto": the k-d
-            tree for CPU tensors when SciPy is installed (it measured about
-            1.5-2.5x faster than the best brute force on CPU), torch otherwise.
+            tree for CPU tensors when SciPy is installed (faster than the best brute
+            force on CPU, BENCHMARKS.md), torch otherwise.
 
     Returns:
         (B, Q, k) int64 indices into N, sorted by increasing distance. Only
@@ -566,7 +566,7 @@ def random_valid_subset(
     keys = torch.rand(valid.shape, generator=generator, device=valid.device)
     keys.masked_fill_(~valid, 2.0)  # invalid points sort after every valid one
     # Only the first min(n, count) of the random order are ever read: a partial sort (topk)
-    # gives them ~5x faster than argsort of all N keys (65536 -> 4096 here).
+    # gives them for much less than an argsort of all N keys.
     k = min(int(n), valid.shape[1])
     order = keys.topk(k, dim=1, largest=False, sorted=True).indices
     columns = torch.arange(int(n), device=valid.device).unsqueeze(0) % counts.unsqueeze(1)

@@ -259,8 +259,8 @@ class PatchAlignPolicy(nn.Module):
         device = batch["rgb"].device
         current = batch["gripper_history"][:, -1, :3].float()
         # On CPU under bf16 autocast only the encoding gains (convolutions, large matmuls); a
-        # denoising step is op-overhead bound and bf16 only adds casts (measured 1.2x slower
-        # per step at batch 1), so the steps run in fp32 on the encoded context.
+        # denoising step is op-overhead bound and bf16 only adds casts (slower per step at
+        # batch 1, BENCHMARKS.md), so the steps run in fp32 on the encoded context.
         fp32_steps = device.type == "cpu" and torch.is_autocast_enabled("cpu")
 
         def observe() -> ExpertContext:

@@ -14,7 +14,7 @@ tool-centre point's *setpoint* (``MetaWorldEnv.tcp_setpoint``, where the
 hand is being pulled to), not the measured TCP: the hand lags its mocap
 target by up to 3.5 cm, so a controller on the lagging TCP keeps pushing the
 target on after it has passed, an integrator that overshoots and rings
-(measured: with gain 1 the error after 60 steps was still 2.6 cm). On the
+(tests/test_controller.py holds the tracking to millimetres). On the
 setpoint, gain 1 moves the target onto the goal in one step when it is within
 1 cm and the hand settles within about 5 mm (gravity sag of the weld).
 

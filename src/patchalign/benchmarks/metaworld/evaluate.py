@@ -102,7 +102,7 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
             )
             if oracle_config is not None:
                 # The ceiling cannot beat the expert it rolls forward: its own success on the
-                # same episodes (render-free, ~1 ms a step) says which failures are the expert's.
+                # same episodes (render-free, cheap) says which failures are the expert's.
                 out["expert_successes"] = _expert_successes(task, out["seeds"], max_steps)
             rates.append(float(out["success_rate"]))
             details.append(out)
