@@ -315,24 +315,20 @@ def load_frame(
         num_history: gripper states in ``gripper_history``.
         display: index into ``cameras`` of the drawn camera.
     """
-    import torch
-
-    from patchalign.data.sampler import history_window, resize_images
+    from patchalign.data.sampler import history_window
+    from patchalign.policy.closed_loop import Observation, observation_batch
 
     _check_index(episode, len(store), "episode", f"the store {store.path}")
     meta = store.episode_meta(episode)
     _check_index(frame, meta.num_frames, "frame", f"episode {episode} ({meta.name})")
     images = store.load_frames(episode, [frame], list(cameras))
-    rgb = torch.from_numpy(images["rgb"][0].astype(np.float32) / 255.0)
-    pcd = torch.from_numpy(np.ascontiguousarray(images["pcd"][0], dtype=np.float32))
-    height, width = rgb.shape[-2:]
-    rgb, pcd = resize_images(rgb, pcd, (image_size, image_size))
     low = store.low_dim(episode)
-    history = torch.from_numpy(history_window(low["proprio"], frame, num_history))
-    batch = {
-        "rgb": rgb[None], "pcd": pcd[None], "gripper_history": history[None],
-        "instruction": [meta.instruction], "task": [meta.task],
-    }
+    height, width = images["rgb"].shape[-2:]
+    # The same conversion a closed-loop policy applies to a live observation.
+    obs = Observation(pose=low["proprio"][frame], instruction=meta.instruction, task=meta.task,
+                      rgb=images["rgb"][0], pcd=images["pcd"][0])
+    batch = observation_batch(obs, history_window(low["proprio"], frame, num_history),
+                              image_size=(image_size, image_size))
     cam_ids = [meta.cameras.index(c) for c in cameras]
     intrinsics = extrinsics = None
     if "intrinsics" in low and "extrinsics" in low:
