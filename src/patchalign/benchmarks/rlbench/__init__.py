@@ -1,8 +1,9 @@
 """RLBench (CoppeliaSim): its data formats and the keypose evaluation.
 
-- :mod:`.format`: 3D Diffuser Actor's packaged demos (``.dat``), raw RLBench demos
-  (``low_dim_obs.pkl`` + PNGs), their instruction files, and the converters into an
-  episode store (keyframe episodes).
+- :mod:`.format`: the layouts and conventions (poses, quaternion order, colours) the readers
+  share; :mod:`.packaged`: 3D Diffuser Actor's packaged demos (``.dat``); :mod:`.raw`: raw
+  RLBench demos (``low_dim_obs.pkl`` + PNGs, depth decoding, cameras); :mod:`.instructions`:
+  their instruction files. Each converts into an episode store of keyframe episodes.
 - :mod:`.evaluate`: 25 test episodes per task, up to 20 keyposes reached by RLBench's motion
   planner, through the shared loop of :mod:`patchalign.benchmarks.runner`.
 
