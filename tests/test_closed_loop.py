@@ -157,3 +157,12 @@ def test_patchalign_policy_select_action_is_its_plan_executed_in_receding_horizo
     big = Observation(pose=pose, instruction="x", task="t", rgb=up(obs.rgb), pcd=up(obs.pcd))
     assert policy.select_action(big).shape == (8,)
     assert "_closed_loop" not in policy.state_dict()
+
+
+def test_a_checkpoint_evaluated_with_ddpm_runs_the_full_chain(tmp_path, one_torch_thread):
+    from patchalign.benchmarks.predictors import CheckpointPredictor
+    from patchalign.policy.modeling import PatchAlignPolicy
+
+    PatchAlignPolicy(tiny_config(sampler="ddim", num_inference_steps=3)).save_pretrained(tmp_path / "p")
+    policy = CheckpointPredictor(str(tmp_path / "p"), sampler="ddpm").policy
+    assert policy.config.sampler == "ddpm" and policy.config.inference_steps == policy.config.num_train_timesteps

@@ -21,6 +21,8 @@ class CheckpointPredictor:
         self.checkpoint = str(checkpoint)
         self.device = device
         self.compile_policy = compile_policy
+        if sampler == "ddpm" and num_inference_steps is None:
+            num_inference_steps = 0  # DDPM is the full chain: not the checkpoint's few DDIM steps
         self.overrides = {k: v for k, v in (("sampler", sampler), ("num_inference_steps", num_inference_steps))
                           if v is not None}
         self.precision = precision
