@@ -18,6 +18,8 @@ from typing import Any
 # A saved policy folder (save_pretrained, and every training checkpoint) holds these two files.
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
+# JSON configurations (presets) may carry a note for readers under this key; it is no setting.
+COMMENT_KEY = "_comment"
 
 FUSION_VARIANTS = ("patchalign", "baseline", "patch_grid", "global_token", "global_injection")
 """The one switch between PatchAlign and its ablations (paper Table III):
@@ -319,6 +321,7 @@ class PolicyConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "PolicyConfig":
         data = dict(data)
+        data.pop(COMMENT_KEY, None)
         for old, new in RENAMED_FIELDS.items():  # configs saved before a field was renamed
             if old in data:
                 value = data.pop(old)

@@ -41,7 +41,6 @@ def bench_config(name: str) -> "PolicyConfig":
     if not path.is_file():
         raise ValueError(f"--config must be one of {NAMED_CONFIGS} or a JSON file; {name!r} is neither")
     data = json.loads(path.read_text())
-    data.pop("_comment", None)
     if "model" in data and isinstance(data["model"], dict):
         data = data["model"]
     return PolicyConfig.from_dict({**data, "backbone_weights": "random"})

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from patchalign.atomic import write_json_atomic
-from patchalign.configuration import RENAMED_FIELDS, PolicyConfig
+from patchalign.configuration import COMMENT_KEY, RENAMED_FIELDS, PolicyConfig
 
 # Validation metrics where lower is better (what ``best_metric`` may name). The first four are
 # loss terms; the last two need ``val_sample_actions``.
@@ -225,7 +225,7 @@ class TrainConfig:
         """A configuration from JSON text (a saved config or a preset; a preset's ``_comment`` is
         dropped)."""
         data = json.loads(text)
-        data.pop("_comment", None)
+        data.pop(COMMENT_KEY, None)
         return cls.from_dict(data)
 
     @classmethod
