@@ -96,3 +96,20 @@ def test_eval_keeps_each_benchmarks_protocol_episode_count_unless_told(monkeypat
     for argv in ([], ["--episodes", "3"]):
         cli.run_eval(cli.main_eval_args(["--checkpoint", "ckpt", "--benchmark", benchmark, "--out", str(tmp_path), *extra, *argv]))
     assert seen == [25, 3]
+
+
+def test_the_views_an_evaluation_renders_are_the_trained_ones(tmp_path):
+    from patchalign.benchmarks.metaworld.defaults import DEFAULT_CAMERAS
+    from patchalign.benchmarks.metaworld.evaluate import trained_cameras
+    from patchalign.data import make_synthetic_store
+
+    assert trained_cameras({"data": {"cameras": ["corner", "topview"]}}) == ("corner", "topview")
+    assert trained_cameras({"model": {}, "data": {}}) == DEFAULT_CAMERAS  # a save_pretrained folder
+    store = tmp_path / "store"
+    make_synthetic_store(store, episodes=1, image_size=16, seed=0, mode="keyframe")
+    from patchalign.data import EpisodeStore
+
+    expected = tuple(EpisodeStore.open(store).episode_meta(0).cameras)
+    assert trained_cameras({"data": {"cameras": None, "store": str(store)}}) == expected
+    with pytest.raises(ValueError, match="which is not here"):
+        trained_cameras({"data": {"cameras": None, "store": str(tmp_path / "gone")}})

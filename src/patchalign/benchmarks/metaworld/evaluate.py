@@ -23,16 +23,23 @@ METAWORLD_EPISODES = 20
 
 
 def trained_cameras(train_config: dict[str, Any]) -> tuple[str, ...]:
-    """The cameras a policy was trained on, in order: ``data.cameras``, or, where that is
-    ``None`` ("every camera of the store"), the training store's.
+    """The cameras a policy was trained on, in order: ``data.cameras``; where that is ``None``
+    ("every camera of the store"), the training store's; for a policy saved without a training
+    configuration (``save_pretrained``), Meta-World's default view.
 
     Raises:
         ValueError: ``data.cameras`` is None and the store is not on this machine (evaluating
             with a guessed view would be a silent wrong answer).
     """
+    from patchalign.benchmarks.metaworld.defaults import DEFAULT_CAMERAS
+
     data = train_config.get("data", {})
     if data.get("cameras"):
         return tuple(data["cameras"])
+    if "cameras" not in data and "store" not in data:
+        log.warning("the policy comes without a training configuration: rendering Meta-World's default "
+                    "view %s", list(DEFAULT_CAMERAS))
+        return DEFAULT_CAMERAS
     store = data.get("store")
     if store and Path(store).exists():
         from patchalign.data import EpisodeStore
