@@ -170,7 +170,7 @@ def test_store_with_other_settings_is_refused(collected):
 
 
 def test_cli_registers_collect_metaworld(tmp_path):
-    from patchalign.benchmarks.metaworld import cli
+    from patchalign.apps import collect as cli
 
     parser = argparse.ArgumentParser()
     cli.register(parser.add_subparsers(dest="command"))
