@@ -70,13 +70,14 @@ def test_two_gloo_processes_equal_one_process_with_the_same_global_batch(tmp_pat
     previous = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        # Built first, so the forked ranks inherit the loaded CLIP weights.
         single = Trainer(config(store, per_process_batch=4), tmp_path / "single")
         fresh = {k: v.clone() for k, v in single.policy.trainable_state_dict().items()}
-        # fork, not spawn: a spawned child re-imports torch, open_clip and diffusers (~30 s on a
-        # busy 2-core machine). Safe here: CPU only, one intra-op thread, no process group yet.
+        # spawn, not fork: a forked rank fails ("autograd's threading in combination with
+        # fork-based multiprocessing") once any earlier test in this pytest process has started
+        # autograd's worker threads, which depends on the tests that ran before. Spawned ranks
+        # re-import torch and build the same seeded policy.
         mp.start_processes(_rank_main, args=(2, free_port(), str(store), str(tmp_path)), nprocs=2, join=True,
-                           start_method="fork")
+                           start_method="spawn")
         single.fit()
     finally:
         torch.set_num_threads(previous)
