@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -86,3 +88,12 @@ def one_torch_thread():
 @pytest.fixture
 def config() -> PolicyConfig:
     return tiny_config()
+
+
+def load_benchmark_script(name: str):
+    """A script of ``benchmarks/`` (not a package) loaded as a module, for testing its parts."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -1,18 +1,12 @@
 """benchmarks/roofline.py: the FLOP count it divides by the machine's peak (no timing asserted)."""
 
-import importlib.util
-from pathlib import Path
-
 import torch
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "roofline.py"
+from conftest import load_benchmark_script
 
 
 def _roofline():
-    spec = importlib.util.spec_from_file_location("roofline", _PATH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark_script("roofline")
 
 
 def test_flop_count_of_a_matmul_and_a_convolution_is_the_textbook_number():

@@ -2,20 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
-from pathlib import Path
 
 import torch
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "side_by_side_3dda.py"
+from conftest import load_benchmark_script
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("side_by_side_3dda", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark_script("side_by_side_3dda")
 
 
 def _brute_force_fps(pos: torch.Tensor, k: int, start: int) -> torch.Tensor:
