@@ -9,13 +9,14 @@ the statements alternating, ``--repeats`` rounds; medians and the ratio to ``imp
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from patchalign.atomic import write_json_atomic
+from patchalign.speed.timing import cpu_info, load_average
 
 STATEMENTS = {
     "python": "pass",
@@ -29,23 +30,6 @@ STATEMENTS = {
         "PatchAlignPolicy(PolicyConfig(backbone_weights='random', image_size=64, embedding_dim=48, num_heads=4))"
     ),
 }
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
-
-
-def load_average() -> float:
-    try:
-        return float(Path("/proc/loadavg").read_text().split()[0])
-    except OSError:
-        return float("nan")
 
 
 def main() -> None:
@@ -67,13 +51,10 @@ def main() -> None:
                    "ratio_to_torch": round(statistics.median(t) / torch_median, 2)} for name, t in times.items()}
     for name, row in rows.items():
         print(f"{name:58s} median {row['median_s']:6.2f} s  min {row['min_s']:6.2f} s  {row['ratio_to_torch']:4.2f}x torch")
-    payload = {"cpu": cpu_model(), "repeats": args.repeats, "load_average": [min(loads), max(loads)],
+    payload = {**cpu_info(), "repeats": args.repeats, "load_average": [min(loads), max(loads)],
                "python": sys.version.split()[0], "rows": rows}
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.out.with_suffix(".tmp")
-        tmp.write_text(json.dumps(payload, indent=2))
-        tmp.replace(args.out)
+        write_json_atomic(args.out, payload)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,6 @@ run as ratios. Set up and run::
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 import types
 from pathlib import Path
@@ -40,7 +39,7 @@ import torch
 from patchalign.atomic import write_json_atomic
 from patchalign.configuration import GNFACTOR_LOWER, GNFACTOR_UPPER
 from patchalign.speed.inputs import autocast, make_optimizer, synthetic_batch, train_step
-from patchalign.speed.timing import load_average, time_interleaved
+from patchalign.speed.timing import cpu_info, load_average, time_interleaved
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -220,10 +219,7 @@ def main() -> None:
         print(f"| {r['step']} | {r['3dda']:.2f} | {r['baseline']:.2f} | {r['patchalign']:.2f} | "
               f"{r['3dda'] / r['patchalign']:.2f}x |")
     if args.out:
-        cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                    if line.startswith("model name")), platform.processor())
-        flags = next((line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")), "")
-        write_json_atomic(args.out, {"cpu": cpu, "amx_bf16": "amx_bf16" in flags, "threads": args.threads,
+        write_json_atomic(args.out, {**cpu_info(), "threads": args.threads,
                                      "repeats": args.repeats, "fps": fps, "rows": rows}, default=str)
 
 

@@ -34,6 +34,23 @@ def load_average() -> float:
         return float("nan")
 
 
+def cpu_info() -> dict[str, Any]:
+    """The CPU a figure was measured on: its model name and whether it has AMX-BF16 (bf16
+    matmuls are several times faster with it, so figures compare only within one machine)."""
+    import platform
+
+    model, flags = platform.processor(), ""
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+            elif line.startswith("flags") and not flags:
+                flags = line
+    except OSError:  # not Linux
+        pass
+    return {"cpu": model, "amx_bf16": "amx_bf16" in flags.split()}
+
+
 def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int,
                      repeats_of: dict[str, int] | None = None) -> dict[str, dict[str, float]]:
     """Wall and CPU time of each function: ``{name: {median, p25, p75, min, cpu_median, n}}``.
