@@ -60,7 +60,7 @@ from patchalign.benchmarks.calvin.format import (
     robot_obs_to_pose,
 )
 from patchalign.benchmarks.runner import StepOutcome, run_closed_loop
-from patchalign.policy.closed_loop import ClosedLoop, Observation, PoseHistory, Predictor, observation_batch
+from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
 if TYPE_CHECKING:
     from patchalign.data import EpisodeStore
@@ -73,6 +73,7 @@ __all__ = [
     "CalvinNotInstalledError",
     "InitialState",
     "SubtaskOutcome",
+    "calvin_observation",
     "calvin_sequences",
     "calvin_validation_instructions",
     "evaluate_calvin",
@@ -82,7 +83,6 @@ __all__ = [
     "load_instructions",
     "make_calvin_env",
     "make_calvin_oracle",
-    "observation_to_batch",
     "pose_to_calvin_action",
     "run_chain",
     "validate_dataset_dir",
@@ -280,9 +280,14 @@ def static_camera_of(env: Any, name: str = "static") -> CalvinStaticCamera:
     return CalvinStaticCamera.from_pybullet(cam.viewMatrix, cam.fov, cam.width, cam.height, source=f"env camera {name!r}")
 
 
-def calvin_observation(obs: Mapping[str, Any], camera: CalvinStaticCamera, instruction: str, task: str) -> Observation:
-    """A CALVIN observation -> the benchmark-neutral :class:`Observation`: the static camera's
-    ``rgb`` (1, 3, H, W) uint8 and ``pcd`` (1, 3, H, W) world xyz from its depth, ``pose`` (8,) xyzw."""
+def calvin_observation(obs: Mapping[str, Any], camera: CalvinStaticCamera, instruction: str, task: str, *,
+                       images: bool = True) -> Observation:
+    """A CALVIN observation -> the benchmark-neutral :class:`Observation`: ``pose`` (8,) xyzw and,
+    with ``images``, the static camera's ``rgb`` (1, 3, H, W) uint8 and ``pcd`` (1, 3, H, W) world
+    xyz from its depth (unprojected only for the observations that a plan reads)."""
+    pose = robot_obs_to_pose(obs["robot_obs"])
+    if not images:
+        return Observation(pose=pose, instruction=instruction, task=task)
     try:
         rgb = np.asarray(obs["rgb_obs"]["rgb_static"])
         depth = np.asarray(obs["depth_obs"]["depth_static"])
@@ -290,27 +295,8 @@ def calvin_observation(obs: Mapping[str, Any], camera: CalvinStaticCamera, instr
         raise ValueError(f"CALVIN observation lacks rgb_obs.rgb_static / depth_obs.depth_static ({err!r})") from err
     if rgb.ndim != 3 or rgb.shape[2] != 3 or depth.shape != rgb.shape[:2]:
         raise ValueError(f"CALVIN static camera: expected rgb (H, W, 3) and depth (H, W), got {rgb.shape} and {depth.shape}")
-    return Observation(pose=robot_obs_to_pose(obs["robot_obs"]), instruction=instruction, task=task,
-                       rgb=rgb.transpose(2, 0, 1)[None], pcd=camera.point_cloud(depth)[None])
-
-
-def observation_to_batch(
-    obs: Mapping[str, Any],
-    camera: CalvinStaticCamera,
-    instruction: str,
-    history: PoseHistory,
-    task: str,
-    image_size: tuple[int, int] | None = None,
-) -> dict[str, Any]:
-    """A CALVIN observation -> the canonical one-sample batch (:func:`observation_batch`).
-
-    Returns:
-        ``rgb`` (1, 1, 3, H, W) float in [0, 1], ``pcd`` (1, 1, 3, H, W)
-        world xyz from the static depth, ``gripper_history`` (1, nhist, 8)
-        xyzw, ``instruction`` and ``task`` as one-element lists.
-    """
-    return observation_batch(calvin_observation(obs, camera, instruction, task), history.array(),
-                             image_size=None if image_size is None else tuple(image_size))
+    return Observation(pose=pose, instruction=instruction, task=task, rgb=rgb.transpose(2, 0, 1)[None],
+                       pcd=camera.point_cloud(depth)[None])
 
 
 def pose_to_calvin_action(pose: np.ndarray, *, gripper_threshold: float = 0.5) -> tuple[tuple[float, ...], ...]:
@@ -373,21 +359,15 @@ def run_chain(
         start_info = env.get_info()
         policy.reset()
         instruction = config.instructions[task]
-        latest = {"obs": obs}
 
         def step(pose: np.ndarray, images: bool) -> StepOutcome:
-            raw, _, _, info = env.step(pose_to_calvin_action(pose, gripper_threshold=config.gripper_threshold))
-            latest["obs"] = raw
+            nonlocal obs
+            obs, _, _, info = env.step(pose_to_calvin_action(pose, gripper_threshold=config.gripper_threshold))
             solved = task in oracle.get_task_info_for_set(start_info, info, {task})
-            if images:
-                return StepOutcome(calvin_observation(raw, camera, instruction, task), success=solved)
-            # The depth is unprojected only for the observations that a plan reads.
-            pose_only = Observation(pose=robot_obs_to_pose(raw["robot_obs"]), instruction=instruction, task=task)
-            return StepOutcome(pose_only, success=solved)
+            return StepOutcome(calvin_observation(obs, camera, instruction, task, images=images), success=solved)
 
         result = run_closed_loop(policy, step, calvin_observation(obs, camera, instruction, task),
                                  max_steps=config.max_steps)
-        obs = latest["obs"]
         outcomes.append(SubtaskOutcome(task, result.success, result.steps))
         if not result.success:
             break

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from patchalign.benchmarks.runner import StepOutcome, run_closed_loop
-from patchalign.policy.closed_loop import ClosedLoop, Observation, PoseHistory, Predictor, observation_batch
+from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
 logger = logging.getLogger(__name__)
 
@@ -50,7 +50,7 @@ __all__ = [
     "evaluate_rlbench",
     "keypose_to_rlbench_action",
     "make_rlbench_env",
-    "observation_to_batch",
+    "rlbench_observation",
 ]
 
 # The single-view benchmark's tasks (GNFactor's 10, as in 3DDA and the paper).
@@ -152,19 +152,6 @@ def rlbench_observation(obs: Any, instruction: str, cameras: Sequence[str], task
         pcds.append(pcd.transpose(2, 0, 1))
     return Observation(pose=_rlbench_pose(obs), instruction=instruction, task=task, rgb=np.stack(rgbs),
                        pcd=np.stack(pcds))
-
-
-def observation_to_batch(
-    obs: Any, instruction: str, history: PoseHistory, cameras: Sequence[str], task: str
-) -> dict[str, Any]:
-    """An RLBench observation -> the canonical one-sample batch (:func:`observation_batch`).
-
-    Returns:
-        ``rgb`` (1, ncam, 3, H, W) float in [0, 1], ``pcd`` (1, ncam, 3, H, W)
-        world xyz, ``gripper_history`` (1, nhist, 8) xyzw, ``instruction`` and
-        ``task`` as one-element lists.
-    """
-    return observation_batch(rlbench_observation(obs, instruction, cameras, task), history.array())
 
 
 def keypose_to_rlbench_action(pose: np.ndarray, *, gripper_threshold: float = 0.5) -> np.ndarray:
