@@ -6,8 +6,8 @@
 * :class:`EpisodeDataset`, :class:`SamplerConfig`, :func:`collate_samples`,
   :func:`split_episodes`, :class:`EpochSampler` — samples in the format of
   ``docs/contracts.md`` and a resumable, DDP-sharded order (``sampler.py``);
-* :func:`random_rescale` — 3DDA's joint RGB/XYZ rescale augmentation
-  (``augment.py``);
+* :func:`random_rescale` — 3DDA's joint RGB/XYZ rescale augmentation, and
+  :func:`translate_poses` — a rigid translation of the scene (``augment.py``);
 * :func:`make_synthetic_store` — box-reaching scenes with exact geometry for
   tests and smoke runs (``synthetic.py``).
 
@@ -23,6 +23,7 @@ import importlib
 # (and with it this package), and importing torch and zarr here made ``patchalign --help`` slow.
 _LAZY = {
     "RandomRescale": "augment", "random_rescale": "augment", "rescale_rgb_pcd": "augment",
+    "translate_poses": "augment", "translation_offsets": "augment",
     "POSE_DIM": "episode", "Episode": "episode", "pcd_from_depth": "episode",
     "EpisodeDataset": "sampler", "EpochSampler": "sampler", "SamplerConfig": "sampler",
     "collate_samples": "sampler", "resample_path": "sampler", "split_episodes": "sampler",

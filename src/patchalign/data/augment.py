@@ -1,4 +1,5 @@
-"""Training augmentation: 3D Diffuser Actor's joint random rescale of RGB and XYZ.
+"""Training augmentation: 3D Diffuser Actor's joint random rescale of RGB and XYZ, and a
+rigid translation of the whole scene (:func:`translate_poses`, ``data.augment_translate``).
 
 Method spec section 6: each sample's camera images are rescaled by a factor
 s ~ U[0.75, 1.25] and cropped (s > 1) or padded (s < 1) back to their size,
@@ -137,3 +138,52 @@ def _check_range(scale_range: Sequence[float]) -> tuple[float, float]:
     if not 0 < low <= high:
         raise ValueError(f"scale_range must satisfy 0 < low <= high, got {tuple(scale_range)}")
     return low, high
+
+
+def translation_offsets(seeds: Sequence[int], half_range: Sequence[float]) -> torch.Tensor:
+    """One offset per sample, uniform in ``[-half_range, half_range]`` per axis (metres).
+
+    Args:
+        seeds: ``(B,)`` per-sample seeds (the trainer's ``sample_seed``): a sample's offset does
+            not depend on its batch, so resumed and sharded runs draw the same ones.
+        half_range: ``(3,)`` non-negative half-widths of x, y, z.
+
+    Returns:
+        ``(B, 3)`` float32 offsets.
+    """
+    half = torch.as_tensor([float(v) for v in half_range], dtype=torch.float64)
+    if half.shape != (3,) or not torch.isfinite(half).all() or (half < 0).any():
+        raise ValueError(f"half_range must be three finite values >= 0 (x, y, z metres), got {list(half_range)}")
+    u = torch.stack([torch.rand(3, generator=torch.Generator().manual_seed(int(s)), dtype=torch.float64)
+                     for s in seeds])
+    return ((2 * u - 1) * half).float()
+
+
+def translate_poses(batch: dict[str, Any], offsets: torch.Tensor) -> dict[str, Any]:
+    """Move the gripper history and the target by each sample's offset; the scene moves with them.
+
+    The point cloud itself is left as observed and the offsets are stored as ``scene_shift``: the
+    policy applies them after its workspace crop and table cut (``scene_geometry``), so what is
+    cropped does not depend on the offset and the frozen-feature and region caches stay valid.
+    The relative target (target minus current pose) is unchanged; what changes is every absolute
+    position the model sees, so it cannot key its motion on where in the workspace things are.
+
+    Args:
+        batch: with ``gripper_history (B, n, 8)`` and optionally ``action (B, L, 8)``.
+        offsets: ``(B, 3)`` metres.
+
+    Returns:
+        A copy of ``batch`` with the positions (columns 0:3) moved and ``scene_shift (B, 3)``.
+    """
+    history = batch["gripper_history"]
+    if offsets.shape != (history.shape[0], 3):
+        raise ValueError(f"offsets: expected ({history.shape[0]}, 3), got {tuple(offsets.shape)}")
+    if "scene_shift" in batch:
+        raise ValueError("batch is already translated (it has 'scene_shift')")
+    out = {**batch, "scene_shift": offsets.to(history.dtype)}
+    for key in ("gripper_history", "action"):
+        if key in batch:
+            poses = batch[key].clone()
+            poses[..., :3] += offsets.to(poses.dtype)[:, None, :]
+            out[key] = poses
+    return out

@@ -65,6 +65,11 @@ def validate_batch(batch: dict[str, Any], config: PolicyConfig, *, training: boo
         if tuple(action.shape) != (b, config.horizon, 8):
             raise ValueError(f"batch['action'] must have shape ({b}, {config.horizon}, 8), got {tuple(action.shape)}")
         _check_poses(action, "action")
+    shift = batch.get("scene_shift")
+    if shift is not None:
+        if not isinstance(shift, torch.Tensor) or tuple(shift.shape) != (b, 3) or not torch.isfinite(shift).all():
+            raise ValueError(f"batch['scene_shift'] must be a finite ({b}, 3) tensor of metres, got "
+                             f"{tuple(shift.shape) if isinstance(shift, torch.Tensor) else type(shift).__name__}")
     features = batch.get("backbone_features")
     if features is not None and not isinstance(features, dict):
         raise TypeError("batch['backbone_features'] must be a dict {level: (B, ncam, C, h, w)}")

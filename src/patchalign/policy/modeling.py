@@ -129,7 +129,9 @@ class PatchAlignPolicy(nn.Module):
     def encode_scene(self, batch: dict[str, Any], generators: list[torch.Generator] | None = None) -> SceneTokens:
         """Fused scene tokens of a (validated) batch.
 
-        Optional batch entries: ``backbone_features`` (the frozen-feature cache), ``subset_seeds``
+        Optional batch entries: ``scene_shift (B, 3)`` (metres: the training translation of
+        ``data.augment_translate``, already added to the poses, added to ``pcd`` after the crop),
+        ``backbone_features`` (the frozen-feature cache), ``subset_seeds``
         ``(B,)`` (the point subset's own seeds, instead of ``generators``) and ``region_keep`` /
         ``region_centers`` / ``region_groups`` (the subset, FPS centres and kNN groups
         precomputed from those seeds: :mod:`patchalign.train.region_cache`).
@@ -160,8 +162,8 @@ class PatchAlignPolicy(nn.Module):
                            region_valid=region_valid, region_indices=indices)
 
     def scene_geometry(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """:func:`scene_geometry` of the batch's ``pcd``."""
-        return scene_geometry(batch["pcd"], self.config)
+        """:func:`scene_geometry` of the batch's ``pcd``, moved by its ``scene_shift`` if any."""
+        return scene_geometry(batch["pcd"], self.config, shift=batch.get("scene_shift"))
 
     def encode(self, batch: dict[str, Any], generators: list[torch.Generator] | None = None) -> ExpertContext:
         """Everything the denoiser needs from one observation (computed once per call)."""
@@ -403,8 +405,12 @@ class PatchAlignPolicy(nn.Module):
         return policy.to(map_location)
 
 
-def scene_geometry(pcd: torch.Tensor, config: PolicyConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+def scene_geometry(pcd: torch.Tensor, config: PolicyConfig, shift: torch.Tensor | None = None,
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """XYZ images ``(B, ncam, 3, H, W)`` in metres -> the model's frame and what of it is usable.
+
+    ``shift (B, 3)`` (metres) moves every valid point after the workspace crop and the table cut,
+    which stay those of the observed cloud (translation augmentation, ``data/augment.py``).
 
     Returns:
         ``pcd_norm (B, ncam, 3, H, W)`` normalised to the workspace box (0 where invalid),
@@ -432,6 +438,9 @@ def scene_geometry(pcd: torch.Tensor, config: PolicyConfig) -> tuple[torch.Tenso
         above = pixel_valid & (pcd[:, :, 2] > config.region_min_z)
         some = above.flatten(1).any(dim=1)[:, None, None, None]
         region_valid = torch.where(some, above, pixel_valid)
+    if shift is not None:
+        step = (shift.to(pcd.dtype) / (hi - lo) * 2)[:, None, :, None, None]
+        pcd_norm = torch.where(pixel_valid.unsqueeze(2), pcd_norm + step, pcd_norm)
     return pcd_norm, pixel_valid, region_valid
 
 

@@ -49,6 +49,10 @@ class DataConfig:
     augment_rescale: bool = False
     """3DDA's joint RGB/XYZ random rescale (training only)."""
     rescale_range: tuple[float, float] = (0.75, 1.25)
+    augment_translate: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Training only: move each sample's scene, gripper history and target by one offset, uniform
+    in ± these half-widths per axis (x, y, z metres; 0 = off). The crop is the observation's, so
+    the frozen-feature and region caches stay valid (``data/augment.py``, ``translate_poses``)."""
     skip_corrupt: bool = False
     """Skip (and report) corrupt episodes instead of failing."""
     num_workers: int = 0
@@ -64,6 +68,10 @@ class DataConfig:
             raise ValueError(f"data.rescale_range must be (low, high) with 0 < low <= high, got {self.rescale_range}")
         if self.num_workers < 0:
             raise ValueError("data.num_workers must be >= 0")
+        self.augment_translate = tuple(float(v) for v in self.augment_translate)
+        if len(self.augment_translate) != 3 or not all(0.0 <= v < float("inf") for v in self.augment_translate):
+            raise ValueError("data.augment_translate must be three finite half-widths >= 0 (x, y, z metres), "
+                             f"got {list(self.augment_translate)}")
 
 
 @dataclass

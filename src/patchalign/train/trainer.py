@@ -51,7 +51,7 @@ import torch.distributed as dist
 from patchalign.atomic import write_json_atomic
 from patchalign.data import EpisodeDataset, EpisodeStore, EpochSampler, collate_samples, split_episodes
 from patchalign.train.feature_cache import sampler_config_for
-from patchalign.data.augment import rescale_rgb_pcd
+from patchalign.data.augment import rescale_rgb_pcd, translate_poses, translation_offsets
 from patchalign.configuration import WEIGHTS_NAME
 from patchalign.locks import LockHeld, exclusive_lock
 from patchalign.policy.modeling import PatchAlignPolicy
@@ -292,6 +292,9 @@ class Trainer:
             low, high = cfg.data.rescale_range
             scales = [low + (high - low) * np.random.default_rng(s).random() for s in seeds]
             batch["rgb"], batch["pcd"] = rescale_rgb_pcd(batch["rgb"], batch["pcd"], scales)
+        if train and any(cfg.data.augment_translate):
+            offsets = translation_offsets([sample_seed(s, 0x7A5) for s in seeds], cfg.data.augment_translate)
+            batch = translate_poses(batch, offsets)
         if self.feature_cache is not None:
             batch["backbone_features"] = self.feature_cache.lookup(batch["episode"], batch["frame"])
         if train and self.region_cache is not None:
