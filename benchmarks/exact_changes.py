@@ -26,20 +26,11 @@ import subprocess
 
 import torch
 
-from patchalign.speed.inputs import make_optimizer, synthetic_batch, train_step
+from patchalign.speed.inputs import make_optimizer, store_batch, synthetic_batch, train_step
 from patchalign.speed.timing import time_interleaved
 from patchalign.encoders.regions import RegionEncoder
 from patchalign.policy.modeling import PatchAlignPolicy
 from patchalign.atomic import write_json_atomic
-
-
-def store_batch(config, store: str, batch: int) -> dict:
-    from patchalign.data import EpisodeDataset, EpisodeStore, collate_samples
-    from patchalign.train.feature_cache import sampler_config_for
-
-    dataset = EpisodeDataset(EpisodeStore.open(store), sampler_config_for(config))
-    step = max(1, len(dataset) // batch)
-    return collate_samples([dataset[i * step] for i in range(batch)])
 
 
 def main() -> None:

@@ -24,9 +24,9 @@ import json
 import torch
 
 from patchalign.atomic import write_json_atomic
-from patchalign.data import EpisodeDataset, EpisodeStore, collate_samples
+from patchalign.data import EpisodeStore
 from patchalign.policy.modeling import PatchAlignPolicy
-from patchalign.speed.inputs import make_optimizer, train_step
+from patchalign.speed.inputs import make_optimizer, store_batch, train_step
 from patchalign.speed.timing import cpu_info, load_average, time_interleaved
 from patchalign.train.config import apply_overrides, load_preset
 from patchalign.train.feature_cache import FeatureCache, sampler_config_for
@@ -51,9 +51,7 @@ def main() -> None:
     config = apply_overrides(load_preset(args.preset), [f"data.store={json.dumps(args.store)}"])
     store = EpisodeStore.open(args.store)
     sampler = sampler_config_for(config)
-    dataset = EpisodeDataset(store, sampler)
-    stride = max(1, len(dataset) // args.batch)
-    batch = collate_samples([dataset[i * stride] for i in range(args.batch)])
+    batch = store_batch(config, args.store, args.batch)
     draws = [i % 4 for i in range(args.batch)]
     batch["subset_seeds"] = torch.tensor([draw_seed(int(e), int(f), d) for e, f, d in
                                           zip(batch["episode"], batch["frame"], draws)])

@@ -20,6 +20,7 @@ the visualisation reads it from :class:`SceneTokens` rather than recomputing it.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -105,6 +106,13 @@ def _front_mean(pcd: torch.Tensor, valid: torch.Tensor, members: torch.Tensor, m
     return torch.where(use, front_mean, mean)
 
 
+@functools.lru_cache(maxsize=8)
+def _pixel_priority(n: int) -> torch.Tensor:
+    """A fixed pseudo-random priority per pixel ``(n,)`` float64: the resectioning subset spreads
+    over the image and does not depend on the global RNG (drawn once per image size)."""
+    return torch.rand(n, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+
+
 def camera_centres(pcd: torch.Tensor, valid: torch.Tensor, max_points: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
     """Each camera's optical centre, recovered from its XYZ image alone (camera resectioning).
 
@@ -129,9 +137,7 @@ def camera_centres(pcd: torch.Tensor, valid: torch.Tensor, max_points: int = 204
     k = min(max_points, n)
     x = pcd.flatten(3).transpose(2, 3).reshape(b * ncam, n, 3).double()
     m = valid.reshape(b * ncam, n)
-    # A fixed pseudo-random priority per pixel, so the subset spreads over the image and does
-    # not depend on the global RNG.
-    priority = torch.rand(n, generator=torch.Generator().manual_seed(0), dtype=torch.float64).to(pcd.device)
+    priority = _pixel_priority(n).to(pcd.device)
     pick = torch.where(m, priority + 1.0, torch.zeros_like(priority)).topk(k, dim=1).indices  # (R, k)
     w = torch.gather(m, 1, pick).double()  # 0 for the invalid pixels a sparse image had to take
     points = torch.gather(x, 1, pick.unsqueeze(-1).expand(-1, -1, 3))

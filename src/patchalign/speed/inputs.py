@@ -14,6 +14,7 @@ if TYPE_CHECKING:  # heavy imports stay inside functions (``patchalign --help`` 
 
     from patchalign.configuration import PolicyConfig
     from patchalign.policy.modeling import PatchAlignPolicy
+    from patchalign.train.config import TrainConfig
 
 
 NAMED_CONFIGS = ("rlbench", "metaworld", "smoke")
@@ -99,6 +100,16 @@ def synthetic_batch(config: "PolicyConfig", batch: int, *, seed: int = 0, with_a
     if with_action:
         out["action"] = poses(config.horizon)
     return out
+
+
+def store_batch(config: "TrainConfig", store: str, batch: int) -> dict[str, Any]:
+    """``batch`` real training samples of ``store``, spread evenly over it (collated)."""
+    from patchalign.data import EpisodeDataset, EpisodeStore, collate_samples
+    from patchalign.train.feature_cache import sampler_config_for
+
+    dataset = EpisodeDataset(EpisodeStore.open(store), sampler_config_for(config))
+    stride = max(1, len(dataset) // batch)
+    return collate_samples([dataset[i * stride] for i in range(batch)])
 
 
 def with_backbone_features(policy: "PatchAlignPolicy", batch: dict[str, Any]) -> dict[str, Any]:
