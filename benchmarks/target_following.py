@@ -11,9 +11,10 @@ mode; medians over the frames, so the first call's warm-up does not count).
 
 ``rollouts``: run a checkpoint closed loop (the evaluation's rollout and controller) and fit, per
 axis, the slope of the hand's final position on the target's position over the episodes: 1 is a
-policy that follows the target, 0 one that goes to the same place whatever the layout. The same
-on the training layouts (``--layouts collect``) separates "does not generalise" from "never
-learned to look".
+policy that follows the target, 0 one that goes to the same place whatever the layout; and the
+same slope for the end of the first plan, made before the hand has moved (what the scene alone
+tells the policy, without its own motion to extrapolate). The same on the training layouts
+(``--layouts collect``) separates "does not generalise" from "never learned to look".
 
     MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/target_following.py patches --task reach-v3 --episodes 8
     MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/target_following.py rollouts --checkpoint runs/mw3_patchalign_s0 \\
@@ -124,30 +125,45 @@ def rollouts(args: argparse.Namespace) -> dict[str, Any]:
         return out
 
     env.step = tracked_step  # type: ignore[method-assign]
+    plans: list[np.ndarray] = []
+
+    def recording(batch):
+        out = predictor(batch)
+        plans.append(out[0, :, :3].detach().cpu().numpy())
+        return out
+
     rows = []
     try:
         for index in range(args.episodes):
             seed = episode_seed(args.layouts, args.seed, index)
             track.clear()
-            result = run_episode(args.task, predictor, seed=seed, nhist=settings.nhist, horizon=settings.horizon,
+            plans.clear()
+            result = run_episode(args.task, recording, seed=seed, nhist=settings.nhist, horizon=settings.horizon,
                                  replan_every=settings.replan_every, max_steps=args.max_steps, env=env,
                                  controller=settings.controller)
             env.reset(seed)  # the layout's target, before the episode moved anything
             target = target_position(env)
             path = np.stack(track)
             rows.append({"seed": seed, "success": bool(result["success"]), "target": target.round(4).tolist(),
-                         "final": path[-1].round(4).tolist(),
+                         "final": path[-1].round(4).tolist(), "first_plan_end": plans[0][-1].round(4).tolist(),
                          "closest_cm": round(100 * float(np.linalg.norm(path - target, axis=1).min()), 2)})
             print(json.dumps(rows[-1]), flush=True)
     finally:
         env.close()
     final = np.array([r["final"] for r in rows])
+    first = np.array([r["first_plan_end"] for r in rows])
     target = np.array([r["target"] for r in rows])
-    slopes = [float(np.polyfit(target[:, k], final[:, k], 1)[0]) if target[:, k].std() > 1e-6 else None
-              for k in range(3)]
+
+    def slopes(of: np.ndarray) -> list[float | None]:
+        return [round(float(np.polyfit(target[:, k], of[:, k], 1)[0]), 3) if target[:, k].std() > 1e-6 else None
+                for k in range(3)]
+
     return {"what": "rollouts", "task": args.task, "checkpoint": str(checkpoint), "layouts": args.layouts,
             "episodes": rows, "successes": sum(r["success"] for r in rows),
-            "slope_final_on_target": [None if s is None else round(s, 3) for s in slopes],
+            "slope_final_on_target": slopes(final),
+            # The first plan is made before the hand has moved: whatever it knows of the target
+            # there comes from the scene alone, not from extrapolating its own motion.
+            "slope_first_plan_on_target": slopes(first),
             "final_std_cm": (100 * final.std(0)).round(2).tolist(), "target_std_cm": (100 * target.std(0)).round(2).tolist(),
             "median_closest_cm": float(np.median([r["closest_cm"] for r in rows]))}
 
