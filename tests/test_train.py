@@ -419,6 +419,19 @@ def test_bad_configs_raise_clear_errors(store):
         Trainer(load_preset("smoke"), store.parent / "never")
 
 
+def test_precision_auto_resolves_by_the_cpu_and_the_summary_says_which(store, tmp_path, monkeypatch):
+    from patchalign import precision
+
+    for native, expected in ((False, "fp32"), (True, "bf16")):
+        monkeypatch.setattr(precision, "cpu_has_native_bf16", lambda native=native: native)
+        trainer = Trainer(tiny_config(store, "precision=\"auto\"", "max_steps=1", "device=\"cpu\""), tmp_path / expected)
+        assert trainer.precision == expected
+        with trainer._autocast():
+            assert torch.is_autocast_enabled("cpu") == (expected == "bf16")
+        if expected == "fp32":  # (a bf16 step is slow on CPUs without native bf16: resolution suffices)
+            assert trainer.fit()["precision"] == "fp32"
+
+
 def test_presets_load_and_match_the_paper_where_they_claim_to():
     for name in preset_names():
         load_preset(name)

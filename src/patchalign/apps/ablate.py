@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from patchalign.precision import PRECISION_CHOICES
 from patchalign.atomic import write_json_atomic
 from patchalign.benchmarks.report import population_std
 from patchalign.train.run_metrics import TRIVIAL_LINES, validation_curves
@@ -304,7 +305,8 @@ def register(subparsers) -> None:
     p.add_argument("--demos", type=int, default=10, help="Meta-World demos per task when collecting")
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task and seed")
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
+    p.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
+                   help="evaluation precision (default auto: bf16 where the device multiplies it natively, else fp32)")
     p.add_argument("--success-cm", type=float, default=3.0, help="offline benchmark: success radius")
     p.add_argument("--out", required=True)
     p.add_argument("--set", action="append", metavar="FIELD=VALUE")

@@ -20,6 +20,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from patchalign.precision import PRECISION_CHOICES
 from patchalign.atomic import write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -141,7 +142,8 @@ def register(subparsers) -> None:
     p.add_argument("--seeds", default="0", help="comma-separated evaluation seeds")
     p.add_argument("--steps", help="comma-separated checkpoint steps (default: every step checkpoint)")
     p.add_argument("--max-steps", type=int, default=200, help="episode step limit")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
+    p.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
+                   help="evaluation precision (default auto: bf16 where the device multiplies it natively, else fp32)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--ceiling", help="a 'patchalign eval --oracle' results.json to draw as the ceiling")
     p.add_argument("--out", required=True)

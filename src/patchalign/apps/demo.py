@@ -50,7 +50,7 @@ def _evaluate(checkpoint: Path | None, tasks: list[str], episodes: int, seed: in
 
     return evaluate_metaworld(
         checkpoint, tasks=tasks, episodes=episodes, seeds=[seed], replan_every=None, workers=workers,
-        videos=videos, video_dir=video_dir, video_format="gif", device="cpu", precision="bf16", sampler=None,
+        videos=videos, video_dir=video_dir, video_format="gif", device="cpu", precision="auto", sampler=None,
         num_inference_steps=None, max_steps=EPISODE_STEPS, progress=False,
     )
 

@@ -20,6 +20,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from patchalign.precision import PRECISION_CHOICES
 from patchalign.benchmarks.metaworld.evaluate import METAWORLD_EPISODES, evaluate_metaworld
 from patchalign.benchmarks.predictors import CheckpointPredictor
 from patchalign.train.checkpoint import policy_folder, train_config_of
@@ -173,7 +174,8 @@ def register(subparsers) -> None:
     p.add_argument("--video-format", choices=("gif", "mp4"), default="gif")
     p.add_argument("--max-steps", type=int, help="Meta-World: episode step limit (default 500); CALVIN: steps per subtask (default 360)")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    p.add_argument("--precision", choices=PRECISION_CHOICES, default="fp32",
+                   help="fp32 (default), bf16 autocast, or auto: bf16 where the device multiplies it natively")
     p.add_argument("--sampler", choices=("ddpm", "ddim", "dpmsolver"))
     p.add_argument("--num-inference-steps", type=int)
     p.add_argument("--compile", action="store_true",

@@ -25,7 +25,10 @@ class CheckpointPredictor:
             num_inference_steps = 0  # DDPM is the full chain: not the checkpoint's few DDIM steps
         self.overrides = {k: v for k, v in (("sampler", sampler), ("num_inference_steps", num_inference_steps))
                           if v is not None}
-        self.precision = precision
+        from patchalign.precision import resolve_precision
+
+        # "auto" resolves once, here: bf16 where the device multiplies it natively, else fp32.
+        self.precision = resolve_precision(precision, device)
         self.seed = seed
         self._policy = None
         self._generator = None
@@ -48,14 +51,10 @@ class CheckpointPredictor:
         return self._policy
 
     def __call__(self, batch: dict[str, Any]):
-        import contextlib
-
-        import torch
+        from patchalign.precision import autocast
 
         policy = self.policy
-        autocast = (torch.autocast(device_type=torch.device(self.device).type, dtype=torch.bfloat16)
-                    if self.precision == "bf16" else contextlib.nullcontext())
-        with autocast:
+        with autocast(self.precision, self.device):
             return policy.predict_action(batch, generator=self._generator).float()
 
     def __getstate__(self) -> dict[str, Any]:

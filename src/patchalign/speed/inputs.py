@@ -3,10 +3,12 @@ measurements time."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from patchalign.precision import PRECISIONS
+from patchalign.precision import autocast as precision_autocast
 
 
 if TYPE_CHECKING:  # heavy imports stay inside functions (``patchalign --help`` must be fast)
@@ -18,7 +20,6 @@ if TYPE_CHECKING:  # heavy imports stay inside functions (``patchalign --help`` 
 
 
 NAMED_CONFIGS = ("rlbench", "metaworld", "smoke")
-PRECISIONS = ("fp32", "bf16")
 
 
 # --------------------------------------------------------------------------- configurations
@@ -124,14 +125,11 @@ def with_backbone_features(policy: "PatchAlignPolicy", batch: dict[str, Any]) ->
 
 
 def autocast(precision: str):
-    """bf16 autocast on CPU (or CUDA), or nothing for fp32."""
-    import torch
-
+    """bf16 autocast on the CPU, or nothing for fp32: the benchmarks time both as asked,
+    native bf16 or not (``patchalign.precision`` says which the machine has)."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    if precision == "bf16":
-        return torch.autocast(device_type="cpu", dtype=torch.bfloat16)
-    return contextlib.nullcontext()
+    return precision_autocast(precision, "cpu")
 
 
 def train_step(policy: "PatchAlignPolicy", optimizer: "torch.optim.Optimizer", batch: dict[str, Any],

@@ -26,7 +26,7 @@ from patchalign.speed.inputs import (
     train_step,
     with_backbone_features,
 )
-from patchalign.speed.timing import Timing, load_average, time_group
+from patchalign.speed.timing import Timing, cpu_info, load_average, time_group
 
 WHATS = ("train", "predict", "points", "memory", "profile")
 
@@ -632,7 +632,7 @@ def run_benchmarks(config: "PolicyConfig", *, what: list[str], repeats: int = 5,
     payload: dict[str, Any] = {
         "meta": {
             "config_name": config_name, "config": config.to_dict(), "torch": torch.__version__,
-            "threads": torch.get_num_threads(), "cpu": platform.processor() or platform.machine(),
+            "threads": torch.get_num_threads(), **cpu_info(),  # model name, amx_bf16, native_bf16
             "cpu_count": os.cpu_count(), "python": platform.python_version(), "what": list(what),
             "repeats": repeats, "warmup": warmup, "load_start": load_average(),
             "started": time.strftime("%Y-%m-%d %H:%M:%S"), "command": " ".join(sys.argv),

@@ -35,20 +35,24 @@ def load_average() -> float:
 
 
 def cpu_info() -> dict[str, Any]:
-    """The CPU a figure was measured on: its model name and whether it has AMX-BF16 (bf16
-    matmuls are several times faster with it, so figures compare only within one machine)."""
+    """The CPU a figure was measured on: its model name, whether it has AMX-BF16 and whether it
+    has native bf16 at all (AMX-BF16 or AVX512-BF16: bf16 matmuls are several times faster with
+    AMX and tens of times slower without either, so figures compare only within one machine)."""
     import platform
 
-    model, flags = platform.processor(), ""
+    from patchalign.precision import CPU_BF16_FLAGS, cpu_flags
+
+    model = platform.processor()
     try:
         for line in open("/proc/cpuinfo"):
             if line.startswith("model name"):
                 model = line.split(":", 1)[1].strip()
-            elif line.startswith("flags") and not flags:
-                flags = line
+                break
     except OSError:  # not Linux
         pass
-    return {"cpu": model, "amx_bf16": "amx_bf16" in flags.split()}
+    flags = cpu_flags() or frozenset()
+    return {"cpu": model, "amx_bf16": "amx_bf16" in flags,
+            "native_bf16": any(flag in flags for flag in CPU_BF16_FLAGS)}
 
 
 def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int,

@@ -20,6 +20,7 @@ from typing import Any
 
 from patchalign.atomic import write_json_atomic
 from patchalign.configuration import COMMENT_KEY, RENAMED_FIELDS, PolicyConfig
+from patchalign.precision import validate_precision
 
 # Validation metrics where lower is better (what ``best_metric`` may name). The first four are
 # loss terms; the last two need ``val_sample_actions``.
@@ -137,7 +138,9 @@ class TrainConfig:
     """Stop (and checkpoint) after this much training time; 0 = no limit."""
     seed: int = 0
     precision: str = "fp32"
-    """``fp32`` or ``bf16`` (autocast on CPU and CUDA)."""
+    """``fp32``, ``bf16`` (autocast on CPU and CUDA) or ``auto``: bf16 where the device multiplies
+    it natively (CUDA with bf16, CPUs with AMX-BF16 / AVX512-BF16), fp32 elsewhere, where bf16
+    would be tens of times slower (``patchalign.precision``)."""
     compile: bool = False
     """``torch.compile`` the action expert."""
     device: str = "auto"
@@ -179,8 +182,7 @@ class TrainConfig:
             self.optim = OptimConfig(**self.optim)
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
+        validate_precision(self.precision)
         for name in ("log_every", "val_every", "checkpoint_every", "keep_last"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")

@@ -55,6 +55,7 @@ from patchalign.data.augment import rescale_rgb_pcd, translate_poses, translatio
 from patchalign.configuration import WEIGHTS_NAME
 from patchalign.locks import LockHeld, exclusive_lock
 from patchalign.policy.modeling import PatchAlignPolicy
+from patchalign.precision import autocast, resolve_precision
 from patchalign.train import checkpoint as ckpt
 from patchalign.train.config import OptimConfig, TrainConfig
 from patchalign.train.metrics import (
@@ -171,6 +172,8 @@ class Trainer:
         self.rank = int(os.environ.get("RANK", "0"))
         self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         self.device = resolve_device(config.device, self.local_rank)
+        # "auto" becomes fp32 or bf16 here, by what this device multiplies natively.
+        self.precision = resolve_precision(config.precision, self.device)
         if config.num_threads:
             torch.set_num_threads(config.num_threads)
         if self.world_size > 1 and not dist.is_initialized():
@@ -317,9 +320,7 @@ class Trainer:
         return out
 
     def _autocast(self):
-        if self.config.precision == "bf16":
-            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+        return autocast(self.precision, self.device)
 
     # --- the loop -----------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -405,9 +406,9 @@ class Trainer:
         batches = self._batches()
         global_batch = cfg.optim.batch_size * self.world_size * cfg.optim.grad_accumulation
         if self.is_main:
-            log.info("global batch %d = %d per process x %d process(es) x %d accumulation; steps %d -> %d",
-                     global_batch, cfg.optim.batch_size, self.world_size, cfg.optim.grad_accumulation,
-                     self.step, cfg.max_steps)
+            log.info("global batch %d = %d per process x %d process(es) x %d accumulation; steps %d -> %d; "
+                     "precision %s (configured %s)", global_batch, cfg.optim.batch_size, self.world_size,
+                     cfg.optim.grad_accumulation, self.step, cfg.max_steps, self.precision, cfg.precision)
         started, budget, earlier = time.monotonic(), cfg.time_budget_minutes * 60, self.train_seconds
         progress = metrics.progress(cfg.max_steps, self.step) if cfg.progress else None
         stopped_by = "max_steps"
@@ -451,7 +452,7 @@ class Trainer:
         metrics.close()
         if self.world_size > 1:
             dist.barrier()
-        summary = {"step": self.step, "stopped_by": stopped_by, **last_val}
+        summary = {"step": self.step, "stopped_by": stopped_by, "precision": self.precision, **last_val}
         log.info("training stopped at step %d (%s)", self.step, stopped_by)
         return summary
 

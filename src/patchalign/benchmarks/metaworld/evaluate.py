@@ -79,7 +79,11 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
     meta: dict[str, Any] = {"horizon": horizon, "replan_every": replan, "cameras": list(settings.env_config.cameras),
                             "trajectory_target": target, "gripper": settings.controller.gripper}
     if oracle_config is None:
-        meta.update(fusion=model["fusion"], backbone_weights=model["backbone_weights"])
+        from patchalign.precision import resolve_precision
+
+        # Resolved once ("auto": bf16 where native); the report says what ran.
+        precision = resolve_precision(precision, device)
+        meta.update(fusion=model["fusion"], backbone_weights=model["backbone_weights"], precision=precision)
     else:
         meta.update(predictor="oracle")
     results: dict[str, Any] = {"benchmark": "metaworld", "checkpoint": str(checkpoint) if checkpoint else "oracle",
