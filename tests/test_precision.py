@@ -31,9 +31,11 @@ def cpu(monkeypatch, tmp_path):
         path.write_text(text)
         monkeypatch.setattr(prec, "cpu_flags", functools.partial(read, path))
         prec.cpu_has_native_bf16.cache_clear()
+        prec._warn_slow_bf16.cache_clear()
 
     yield use
     prec.cpu_has_native_bf16.cache_clear()
+    prec._warn_slow_bf16.cache_clear()
 
 
 def test_cpu_flags_reads_the_flags_line_and_none_without_a_file(tmp_path):
@@ -59,6 +61,9 @@ def test_explicit_precisions_are_kept_and_bf16_without_native_support_warns(cpu)
         warnings.simplefilter("error")
         assert prec.resolve_precision("fp32", "cpu") == "fp32"
     with pytest.warns(RuntimeWarning, match="no native bf16"):
+        assert prec.resolve_precision("bf16", "cpu") == "bf16"
+    with warnings.catch_warnings():  # once per device: an evaluation and its predictors resolve alike
+        warnings.simplefilter("error")
         assert prec.resolve_precision("bf16", "cpu") == "bf16"
     cpu(AMX_CPU)
     with warnings.catch_warnings():

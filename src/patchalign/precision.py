@@ -84,12 +84,19 @@ def resolve_precision(precision: str, device: "str | object" = "cpu") -> str:
     if precision == "auto":
         return "bf16" if native else "fp32"
     if precision == "bf16" and not native:
-        message = (f"bf16 was asked for on {device}, which has no native bf16 arithmetic (CPU flags "
-                   f"{' / '.join(CPU_BF16_FLAGS)} absent): PyTorch's fallback is far slower than fp32 here; "
-                   "use precision 'auto' or 'fp32'")
-        warnings.warn(message, RuntimeWarning, stacklevel=2)
-        log.warning(message)
+        _warn_slow_bf16(str(device))
     return precision
+
+
+@functools.lru_cache(maxsize=None)
+def _warn_slow_bf16(device: str) -> None:
+    """Once per device and process: an evaluation resolves its precision, then each of its
+    predictors resolves the same value again."""
+    message = (f"bf16 was asked for on {device}, which has no native bf16 arithmetic (CPU flags "
+               f"{' / '.join(CPU_BF16_FLAGS)} absent): PyTorch's fallback is far slower than fp32 here; "
+               "use precision 'auto' or 'fp32'")
+    warnings.warn(message, RuntimeWarning, stacklevel=3)
+    log.warning(message)
 
 
 def autocast(precision: str, device: "str | object" = "cpu"):
@@ -97,9 +104,6 @@ def autocast(precision: str, device: "str | object" = "cpu"):
     import torch
 
     device = torch.device(device)
-    if precision == "auto":
-        precision = resolve_precision(precision, device)
-    validate_precision(precision)
-    if precision == "bf16":
+    if resolve_precision(precision, device) == "bf16":
         return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()

@@ -32,9 +32,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from patchalign.precision import PRECISION_CHOICES
 from patchalign.atomic import write_json_atomic
 from patchalign.benchmarks.report import population_std
+from patchalign.precision import PRECISION_CHOICES
 from patchalign.train.run_metrics import TRIVIAL_LINES, validation_curves
 from patchalign.train.variant import train_variant
 

@@ -20,8 +20,8 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from patchalign.precision import PRECISION_CHOICES
 from patchalign.atomic import write_json_atomic
+from patchalign.precision import PRECISION_CHOICES
 
 log = logging.getLogger(__name__)
 

@@ -20,9 +20,9 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from patchalign.precision import PRECISION_CHOICES
 from patchalign.benchmarks.metaworld.evaluate import METAWORLD_EPISODES, evaluate_metaworld
 from patchalign.benchmarks.predictors import CheckpointPredictor
+from patchalign.precision import PRECISION_CHOICES
 from patchalign.train.checkpoint import policy_folder, train_config_of
 
 log = logging.getLogger(__name__)
