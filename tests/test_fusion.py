@@ -1,5 +1,6 @@
 """Fusion: nearest-center concatenation, fixed 8×8 windows, patch positions that ignore holes."""
 
+import pytest
 import torch
 
 from conftest import make_batch, tiny_config
@@ -153,6 +154,23 @@ def test_encoding_only_the_needed_regions_gives_their_full_features_and_gradient
         grads.append([p.grad.clone() for p in enc.parameters()])
     for a, b in zip(*grads):
         assert torch.allclose(a, b, atol=1e-5)
+    assert torch.equal(part[~needed], torch.zeros_like(part[~needed]))  # nothing else is encoded
+
+
+def test_encoding_no_needed_region_gives_zeros_and_still_reaches_the_pointnet():
+    """A batch that needs no region (all its patches dropped) still builds the PointNet's graph,
+    as each DDP process must for the same parameters, and contributes nothing."""
+    from patchalign.encoders.regions import RegionEncoder
+
+    torch.manual_seed(0)
+    enc = RegionEncoder(num_points=64, num_regions=16, region_size=8, out_dim=8, offset_scale=5.0)
+    cloud, centers, groups = enc.group(torch.rand(2, 100, 3), torch.ones(2, 100, dtype=torch.bool))
+    features = enc.encode(cloud, centers, groups, torch.zeros(2, 16, dtype=torch.bool))
+    assert features.shape == (2, 16, 8) and torch.equal(features, torch.zeros_like(features))
+    features.sum().backward()
+    assert all(p.grad is not None and torch.equal(p.grad, torch.zeros_like(p.grad)) for p in enc.parameters())
+    with pytest.raises(ValueError, match="needed"):
+        enc.encode(cloud, centers, groups, torch.zeros(2, 15, dtype=torch.bool))
 
 
 def test_patchalign_tokens_read_only_encoded_regions():

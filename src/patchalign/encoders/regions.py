@@ -202,22 +202,25 @@ class RegionEncoder(nn.Module):
 
         Args:
             needed: ``(B, K)`` bool, or ``None`` (all). With it, the PointNet runs over the
-                needed regions only (and, in samples that need fewer than the batch's most, a
-                few more to keep one rectangular batch); the others are zero. Each region's
-                feature depends on its own members only, so what a consumer reads of the needed
-                regions is what the full computation gives.
+                needed regions only, those of all samples packed into one flat batch (samples
+                need different numbers: padding every sample to the batch's most would encode
+                up to twice as many); the others are zero. Each region's feature depends on its
+                own members only, so what a consumer reads of the needed regions is what the
+                full computation gives.
         """
         if needed is None:
             return self.pointnet((gather(points, groups) - centers.unsqueeze(-2)) * self.offset_scale)
-        b, k = needed.shape
-        count = max(1, int(needed.sum(dim=1).max()))
-        # Needed regions first, in index order (a stable sort of the "not needed" flag).
-        order = torch.sort((~needed).to(torch.uint8), dim=1, stable=True).indices[:, :count]  # (B, count)
-        sub_groups = torch.gather(groups, 1, order.unsqueeze(-1).expand(-1, -1, groups.shape[-1]))
-        offsets = (gather(points, sub_groups) - gather(centers, order).unsqueeze(-2)) * self.offset_scale
-        sub = self.pointnet(offsets)  # (B, count, d_g)
-        full = sub.new_zeros(b, k, sub.shape[-1])
-        return full.scatter(1, order.unsqueeze(-1).expand(-1, -1, sub.shape[-1]), sub)
+        if needed.shape != groups.shape[:2]:
+            raise ValueError(f"needed {tuple(needed.shape)} does not match the groups' (B, K) {tuple(groups.shape[:2])}")
+        sample, region = needed.nonzero(as_tuple=True)  # (n,) each, sample-major
+        empty = sample.numel() == 0
+        if empty:  # still run the PointNet (on one region) so every process's graph reaches it (DDP)
+            sample, region = needed.new_zeros(1, dtype=torch.long), needed.new_zeros(1, dtype=torch.long)
+        members = groups[sample, region]  # (n, M)
+        offsets = (points[sample.unsqueeze(-1), members] - centers[sample, region].unsqueeze(-2)) * self.offset_scale
+        flat = self.pointnet(offsets.unsqueeze(0)).squeeze(0)  # (n, d_g)
+        full = flat.new_zeros(*needed.shape, flat.shape[-1])
+        return full.index_put((sample, region), flat * 0 if empty else flat)
 
     def forward(
         self, xyz: torch.Tensor, valid: torch.Tensor, generators: list[torch.Generator] | None = None,
