@@ -206,6 +206,35 @@ def test_chunked_checkpointed_pointnet_equals_the_plain_one(with_mask):
         assert torch.allclose(a, b, atol=1e-5)
 
 
+def test_pointnet_over_the_occupied_windows_alone_equals_the_full_computation():
+    """patch_grid encodes only windows with a valid member: an empty one's feature is zero anyway."""
+    from patchalign.encoders.regions import MiniPointNet
+
+    torch.manual_seed(0)
+    net = MiniPointNet(16, hidden_dim=8, checkpoint_chunks=2).train()
+    offsets = torch.randn(3, 12, 6, 3)
+    mask = torch.rand(3, 12, 6) > 0.4
+    mask[0, :5] = False  # empty windows, and samples with different numbers of occupied ones
+    mask[2] = False
+    mask[2, 7, 2] = True
+    weights = torch.linspace(-1, 1, 3 * 12 * 16).view(3, 12, 16)
+    outs, grads = [], []
+    for selected in (False, True):
+        net.zero_grad()
+        x = offsets.clone().requires_grad_(True)
+        if selected:
+            out = net.forward_selected(mask.any(-1), lambda s, w: x[s, w], lambda s, w: mask[s, w])
+        else:
+            out = net(x, mask)
+        (out * weights).sum().backward()
+        outs.append(out.detach())
+        grads.append([x.grad] + [p.grad.clone() for p in net.parameters()])
+    assert torch.equal(outs[0][~mask.any(-1)], torch.zeros(int((~mask.any(-1)).sum()), 16))
+    assert torch.allclose(outs[0], outs[1], atol=1e-6)
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, atol=1e-5)
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_member_max_gradient_equals_torch_max_without_ties(dtype):
     from patchalign.encoders.regions import masked_max

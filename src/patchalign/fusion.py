@@ -261,7 +261,10 @@ class SceneFusion(nn.Module):
         if self.variant == "patch_grid":
             members, mask = window_groups(pcd, region_valid, self.stride)
             offsets, _ = window_offsets(members, mask)
-            window_features = self.window_pointnet(offsets * self.window_offset_scale, mask)
+            # A window without a valid member has a zero feature (masked_max): encode the others
+            # alone (on Meta-World frames most windows lie on the table, below region_min_z).
+            window_features = self.window_pointnet.forward_selected(
+                mask.any(dim=-1), lambda s, w: offsets[s, w] * self.window_offset_scale, lambda s, w: mask[s, w])
             tokens = self.project(torch.cat([patch_features, window_features.to(patch_features.dtype)], -1))
             return SceneTokens(tokens, patch_xyz, patch_valid)
 

@@ -16,6 +16,7 @@ FPS + kNN groups), which is why it accepts a validity mask over group members.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -100,6 +101,27 @@ class MiniPointNet(nn.Module):
             ]
             return torch.cat(pieces, dim=1)
         return self._forward(offsets, mask)
+
+    def forward_selected(
+        self, selected: torch.Tensor, offsets_of: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        mask_of: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """Features ``(B, G, d_g)`` of the ``selected (B, G)`` groups; zeros elsewhere.
+
+        The selected groups of all samples go through the PointNet as one flat batch (samples
+        select different numbers: padding each to the batch's most would encode up to twice as
+        many). ``offsets_of(sample, group)`` / ``mask_of(sample, group)`` return those groups'
+        ``(n, M, 3)`` offsets / ``(n, M)`` member mask for index vectors ``(n,)``. Groups never
+        interact, so each selected feature is the full computation's.
+        """
+        sample, group = selected.nonzero(as_tuple=True)  # (n,) each, sample-major
+        empty = sample.numel() == 0
+        if empty:  # still run the PointNet (on one group) so every process's graph reaches it (DDP)
+            sample = group = selected.new_zeros(1, dtype=torch.long)
+        mask = None if mask_of is None else mask_of(sample, group).unsqueeze(0)
+        flat = self(offsets_of(sample, group).unsqueeze(0), mask).squeeze(0)  # (n, d_g)
+        full = flat.new_zeros(*selected.shape, flat.shape[-1])
+        return full.index_put((sample, group), flat * 0 if empty else flat)
 
     def _forward(self, offsets: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         h = self.stage1(offsets)  # (B, G, M, h)
@@ -202,25 +224,20 @@ class RegionEncoder(nn.Module):
 
         Args:
             needed: ``(B, K)`` bool, or ``None`` (all). With it, the PointNet runs over the
-                needed regions only, those of all samples packed into one flat batch (samples
-                need different numbers: padding every sample to the batch's most would encode
-                up to twice as many); the others are zero. Each region's feature depends on its
-                own members only, so what a consumer reads of the needed regions is what the
-                full computation gives.
+                needed regions only (:meth:`MiniPointNet.forward_selected`); the others are
+                zero. Each region's feature depends on its own members only, so what a consumer
+                reads of the needed regions is what the full computation gives.
         """
         if needed is None:
             return self.pointnet((gather(points, groups) - centers.unsqueeze(-2)) * self.offset_scale)
         if needed.shape != groups.shape[:2]:
             raise ValueError(f"needed {tuple(needed.shape)} does not match the groups' (B, K) {tuple(groups.shape[:2])}")
-        sample, region = needed.nonzero(as_tuple=True)  # (n,) each, sample-major
-        empty = sample.numel() == 0
-        if empty:  # still run the PointNet (on one region) so every process's graph reaches it (DDP)
-            sample, region = needed.new_zeros(1, dtype=torch.long), needed.new_zeros(1, dtype=torch.long)
-        members = groups[sample, region]  # (n, M)
-        offsets = (points[sample.unsqueeze(-1), members] - centers[sample, region].unsqueeze(-2)) * self.offset_scale
-        flat = self.pointnet(offsets.unsqueeze(0)).squeeze(0)  # (n, d_g)
-        full = flat.new_zeros(*needed.shape, flat.shape[-1])
-        return full.index_put((sample, region), flat * 0 if empty else flat)
+
+        def offsets_of(sample: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
+            members = groups[sample, region]  # (n, M)
+            return (points[sample.unsqueeze(-1), members] - centers[sample, region].unsqueeze(-2)) * self.offset_scale
+
+        return self.pointnet.forward_selected(needed, offsets_of)
 
     def forward(
         self, xyz: torch.Tensor, valid: torch.Tensor, generators: list[torch.Generator] | None = None,
