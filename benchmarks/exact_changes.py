@@ -27,12 +27,11 @@ from __future__ import annotations
 
 import argparse
 import platform
-import subprocess
 
 import torch
 
 from patchalign.speed.inputs import make_optimizer, store_batch, synthetic_batch, train_step
-from patchalign.speed.timing import time_interleaved
+from patchalign.speed.timing import cpu_info, time_interleaved
 from patchalign.encoders.regions import MiniPointNet, RegionEncoder
 from patchalign.policy.modeling import PatchAlignPolicy
 from patchalign.atomic import write_json_atomic
@@ -72,9 +71,7 @@ def main() -> None:
     timings = time_interleaved(variants, repeats=args.repeats, warmup=args.warmup)
     base = next(iter(timings.values()))["median"]
     ratios = {name: base / t["median"] for name, t in timings.items()}  # against the first (the full computation)
-    lscpu = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    cpu = next((line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name")), "")
-    flags = next((line.split(":", 1)[1].split() for line in lscpu.splitlines() if line.startswith("Flags")), [])
+    cpu = cpu_info()
     result = {
         "preset": args.preset, "store": args.store, "batch": args.batch, "precision": args.precision,
         "fusion": args.fusion, "threads": args.threads, "num_regions": model.num_regions,
@@ -83,14 +80,14 @@ def main() -> None:
                                       "min": min(needed_counts), "max": max(needed_counts)} if needed_counts else None),
         "kept_tokens_of": sorted(set(kept_tokens)),
         "timings_s": timings, "speedup_vs_full": ratios,
-        "cpu": cpu, "amx": any(f.startswith("amx") for f in flags), "python": platform.python_version(),
+        "cpu": cpu, "python": platform.python_version(),
         "torch": torch.__version__,
     }
     for name, t in timings.items():
         print(f"{name:20s} median {t['median']:.3f} s (p25 {t['p25']:.3f}, p75 {t['p75']:.3f}), {ratios[name]:.2f}x")
     print(f"groups encoded per batch {result['encoded_groups_per_batch']} (of K = {model.num_regions} regions or "
           f"{(model.image_size // model.patch_stride) ** 2} windows per sample); tokens kept (of S) "
-          f"{result['kept_tokens_of']}; {cpu}, AMX {result['amx']}")
+          f"{result['kept_tokens_of']}; {cpu}")
     if args.out:
         write_json_atomic(args.out, result)
 

@@ -36,8 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -184,14 +182,6 @@ def measure(task: str, camera: str, seed: int, length: int, image_size: int, nea
     return result
 
 
-def cpu_model() -> str:
-    try:
-        text = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        return next(line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("Model name"))
-    except (OSError, subprocess.CalledProcessError, StopIteration):
-        return platform.processor() or "unknown"
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", default=DEFAULT_TASKS, help="comma-separated tasks or task sets")
@@ -212,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     from patchalign.benchmarks.metaworld.tasks import CAMERA_PLACEMENTS, WORKSPACES, parse_task_list, workspace_named
+    from patchalign.speed.timing import cpu_info
 
     # Extra placements are registered for this process only.
     CAMERA_PLACEMENTS.update(dict(parse_placement(spec) for spec in args.placement))
@@ -247,13 +238,13 @@ def main(argv: list[str] | None = None) -> int:
                       f"{mean['min_patches']:4d} {mean['table']:6.2f} {mean['grip']:5.2f} {mean['obj']:5.2f} "
                       f"{mean['goal_in']:7.2f} {mean['px_obj']:7.3f} {mean['px_grip']:7.3f} {mean['px_arm']:7.3f}")
     seconds = time.perf_counter() - started
-    print(f"{len(rows) // len(WORKSPACES)} frames in {seconds:.0f} s on {cpu_model()}")
+    print(f"{len(rows) // len(WORKSPACES)} frames in {seconds:.0f} s on {cpu_info()['cpu']}")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         placements = {name: {"base": pl.base, "position": pl.position, "look_at": pl.look_at, "fovy": pl.fovy}
                       for name, pl in CAMERA_PLACEMENTS.items() if name in cameras}
         workspaces = {name: {task: workspace_named(name, task).to_dict() for task in tasks} for name in WORKSPACES}
-        args.out.write_text(json.dumps({"cpu": cpu_model(), "argv": sys.argv[1:], "placements": placements,
+        args.out.write_text(json.dumps({"cpu": cpu_info(), "argv": sys.argv[1:], "placements": placements,
                                         "workspaces": workspaces, "patches_total": total, "summary": summary,
                                         "frames": rows}, indent=1))
         print(f"wrote {args.out}")

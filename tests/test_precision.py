@@ -94,3 +94,18 @@ def test_the_cpu_preset_asks_for_auto():
     from patchalign.train.config import load_preset
 
     assert load_preset("metaworld_cpu").precision == "auto"
+
+
+def test_cpu_info_records_the_model_family_and_the_flags_that_set_the_speed(tmp_path):
+    from patchalign.speed.timing import cpu_info
+
+    path = tmp_path / "cpuinfo"
+    # Two processors: only the first one's block is read.
+    path.write_text("processor\t: 0\ncpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC\n"
+                    "flags\t\t: fpu sse4_2 avx avx2 fma\n\nprocessor\t: 1\nmodel\t\t: 17\n")
+    assert cpu_info(str(path)) == {"cpu": "AMD EPYC", "family": "25", "model": "1", "flags": ["avx2", "fma"],
+                                   "amx_bf16": False, "native_bf16": False}
+    path.write_text(AMX_CPU)
+    info = cpu_info(str(path))
+    assert info["cpu"] == "Intel(R) Xeon(R)" and info["family"] is None
+    assert info["flags"] == ["avx2", "avx512f", "amx_bf16", "amx_tile"] and info["native_bf16"] and info["amx_bf16"]

@@ -34,24 +34,34 @@ def load_average() -> float:
         return float("nan")
 
 
-def cpu_info() -> dict[str, Any]:
-    """The CPU a figure was measured on: its model name, whether it has AMX-BF16 and whether it
-    has native bf16 at all (AMX-BF16 or AVX512-BF16: bf16 matmuls are several times faster with
-    AMX and tens of times slower without either, so figures compare only within one machine)."""
+# The flags that decide how fast a step is here: the vector width, and native bf16 or not.
+SPEED_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+
+
+def cpu_info(cpuinfo: str = "/proc/cpuinfo") -> dict[str, Any]:
+    """The CPU a figure was measured on: its model name, family and model numbers (an
+    "AMD EPYC" may be Zen 3 or Zen 4), which of :data:`SPEED_FLAGS` it has, whether it has
+    AMX-BF16 and whether it has native bf16 at all (AMX-BF16 or AVX512-BF16: bf16 matmuls are
+    several times faster with AMX and several times slower without either, so figures compare
+    only within one machine)."""
     import platform
 
     from patchalign.precision import CPU_BF16_FLAGS, cpu_flags
 
-    model = platform.processor()
+    fields = {"model name": platform.processor(), "cpu family": None, "model": None}
     try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
+        for line in open(cpuinfo):
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key in fields:
+                fields[key] = value.strip()
+            elif key == "flags":  # the first processor's block ends with its flags
                 break
     except OSError:  # not Linux
         pass
-    flags = cpu_flags() or frozenset()
-    return {"cpu": model, "amx_bf16": "amx_bf16" in flags,
+    flags = cpu_flags(cpuinfo) or frozenset()
+    return {"cpu": fields["model name"], "family": fields["cpu family"], "model": fields["model"],
+            "flags": [f for f in SPEED_FLAGS if f in flags], "amx_bf16": "amx_bf16" in flags,
             "native_bf16": any(flag in flags for flag in CPU_BF16_FLAGS)}
 
 
