@@ -50,13 +50,14 @@ def cpu_info(cpuinfo: str = "/proc/cpuinfo") -> dict[str, Any]:
 
     fields = {"model name": platform.processor(), "cpu family": None, "model": None}
     try:
-        for line in open(cpuinfo):
-            key, _, value = line.partition(":")
-            key = key.strip()
-            if key in fields:
-                fields[key] = value.strip()
-            elif key == "flags":  # the first processor's block ends with its flags
-                break
+        with open(cpuinfo) as lines:
+            for line in lines:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in fields:
+                    fields[key] = value.strip()
+                elif key == "flags":  # the first processor's block ends with its flags
+                    break
     except OSError:  # not Linux
         pass
     flags = cpu_flags(cpuinfo) or frozenset()
