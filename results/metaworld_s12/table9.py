@@ -6,8 +6,10 @@ from pathlib import Path
 R = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("/work/main/results")
 RUNS = {
     "3DDA baseline": [R / "metaworld_s7/final_mw5L_baseline_s0", R / "metaworld_s7/final_mw5L_baseline_s1"],
+    "Ex0 patch grid": [R / "metaworld_s13/final_mw5L_patch_grid_s0"],
     "Ex1 global token": [R / "metaworld_s12/final_mw5L_global_token_s0"],
-    "Ex2 global injection": [R / "metaworld_s12/final_mw5L_global_injection_s0"],
+    "Ex2 global injection": [R / "metaworld_s12/final_mw5L_global_injection_s0",
+                             R / "metaworld_s13/final_mw5L_global_injection_s1"],
     "PatchAlign": [R / "metaworld_s7/final_mw5L_patchalign_s0", R / "metaworld_s7/final_mw5L_patchalign_s1"],
 }
 TASKS = ["coffee-pull-v3", "coffee-push-v3", "push-wall-v3", "soccer-v3", "sweep-into-v3"]
@@ -51,8 +53,10 @@ json.dump(table, open(sys.argv[2], "w"), indent=1) if len(sys.argv) > 2 else Non
 # held-out error at step 6000 (the store's validation split, the same 64 samples for every run)
 METRICS = {
     "3DDA baseline": [R / "metaworld_s7/runs/mw5L_baseline_s0", R / "metaworld_s7/runs/mw5L_baseline_s1"],
+    "Ex0 patch grid": [R / "metaworld_s13/runs/mw5L_patch_grid_s0"],
     "Ex1 global token": [R / "metaworld_s12/runs/mw5L_global_token_s0"],
-    "Ex2 global injection": [R / "metaworld_s12/runs/mw5L_global_injection_s0"],
+    "Ex2 global injection": [R / "metaworld_s12/runs/mw5L_global_injection_s0",
+                             R / "metaworld_s13/runs/mw5L_global_injection_s1"],
     "PatchAlign": [R / "metaworld_s7/runs/mw5L_patchalign_s0", R / "metaworld_s7/runs/mw5L_patchalign_s1"],
 }
 print()
