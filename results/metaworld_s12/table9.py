@@ -4,13 +4,14 @@ import json, sys
 from pathlib import Path
 
 R = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("/work/main/results")
+# Each variant's runs as (session folder, run name): its evaluation is SESSION/final_NAME, its
+# training metrics SESSION/runs/NAME.
 RUNS = {
-    "3DDA baseline": [R / "metaworld_s7/final_mw5L_baseline_s0", R / "metaworld_s7/final_mw5L_baseline_s1"],
-    "Ex0 patch grid": [R / "metaworld_s13/final_mw5L_patch_grid_s0"],
-    "Ex1 global token": [R / "metaworld_s12/final_mw5L_global_token_s0"],
-    "Ex2 global injection": [R / "metaworld_s12/final_mw5L_global_injection_s0",
-                             R / "metaworld_s13/final_mw5L_global_injection_s1"],
-    "PatchAlign": [R / "metaworld_s7/final_mw5L_patchalign_s0", R / "metaworld_s7/final_mw5L_patchalign_s1"],
+    "3DDA baseline": [("metaworld_s7", "mw5L_baseline_s0"), ("metaworld_s7", "mw5L_baseline_s1")],
+    "Ex0 patch grid": [("metaworld_s13", "mw5L_patch_grid_s0")],
+    "Ex1 global token": [("metaworld_s12", "mw5L_global_token_s0")],
+    "Ex2 global injection": [("metaworld_s12", "mw5L_global_injection_s0"), ("metaworld_s13", "mw5L_global_injection_s1")],
+    "PatchAlign": [("metaworld_s7", "mw5L_patchalign_s0"), ("metaworld_s7", "mw5L_patchalign_s1")],
 }
 TASKS = ["coffee-pull-v3", "coffee-push-v3", "push-wall-v3", "soccer-v3", "sweep-into-v3"]
 EPISODES = 10
@@ -32,8 +33,8 @@ def per_task(folder):
 
 
 table = {}
-for name, folders in RUNS.items():
-    present = [f for f in folders if (f / "results.json").is_file()]
+for name, runs in RUNS.items():
+    present = [R / session / f"final_{run}" for session, run in runs if (R / session / f"final_{run}" / "results.json").is_file()]
     if not present:
         continue
     rows = [per_task(f) for f in present]
@@ -51,18 +52,10 @@ print("| Δ vs PatchAlign | " + " | ".join(f"{v['mean'] - pa:+.1f}" for v in tab
 json.dump(table, open(sys.argv[2], "w"), indent=1) if len(sys.argv) > 2 else None
 
 # held-out error at step 6000 (the store's validation split, the same 64 samples for every run)
-METRICS = {
-    "3DDA baseline": [R / "metaworld_s7/runs/mw5L_baseline_s0", R / "metaworld_s7/runs/mw5L_baseline_s1"],
-    "Ex0 patch grid": [R / "metaworld_s13/runs/mw5L_patch_grid_s0"],
-    "Ex1 global token": [R / "metaworld_s12/runs/mw5L_global_token_s0"],
-    "Ex2 global injection": [R / "metaworld_s12/runs/mw5L_global_injection_s0",
-                             R / "metaworld_s13/runs/mw5L_global_injection_s1"],
-    "PatchAlign": [R / "metaworld_s7/runs/mw5L_patchalign_s0", R / "metaworld_s7/runs/mw5L_patchalign_s1"],
-}
 print()
-for name, folders in METRICS.items():
+for name, runs in RUNS.items():
     vals = []
-    for f in folders:
+    for f in [R / session / "runs" / run for session, run in runs]:
         if not (f / "metrics.jsonl").is_file():
             continue
         rows = [json.loads(l) for l in (f / "metrics.jsonl").read_text().splitlines() if l.strip()]
