@@ -17,6 +17,7 @@ Everything after ``--`` goes to ``patchalign bench`` (without ``--out``). Writes
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -24,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from patchalign.atomic import write_json_atomic
@@ -31,8 +33,18 @@ from patchalign.atomic import write_json_atomic
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _git(*args: str, cwd: Path = REPO) -> str:
+def git(*args: str, cwd: Path = REPO) -> str:
     return subprocess.run(["git", *args], cwd=cwd, check=True, capture_output=True, text=True).stdout.strip()
+
+
+@contextlib.contextmanager
+def checked_out(rev: str, folder: Path) -> Iterator[Path]:
+    """``rev`` checked out into a detached git worktree at ``folder``, removed afterwards."""
+    git("worktree", "add", "--detach", str(folder), rev)
+    try:
+        yield folder
+    finally:
+        git("worktree", "remove", "--force", str(folder))
 
 
 def run_tree(src: Path, bench_args: list[str], out: Path) -> dict:
@@ -64,12 +76,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("give --out before '--' (it names this script's JSON)")
     if args.rounds < 1:
         parser.error("--rounds must be >= 1")
-    base_rev = _git("rev-parse", args.base)
+    base_rev = git("rev-parse", args.base)
     with tempfile.TemporaryDirectory(prefix="patchalign-ab-") as tmp:
         tmp = Path(tmp)
-        worktree = tmp / "base"
-        _git("worktree", "add", "--detach", str(worktree), base_rev)
-        try:
+        with checked_out(base_rev, tmp / "base") as worktree:
             trees = {"base": worktree / "src", "new": REPO / "src"}
             rounds = []
             for i in range(args.rounds):
@@ -80,8 +90,6 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"round {i + 1} {name}: " + ", ".join(
                         f"{k} {v * 1e3:.0f} ms" for k, v in result[name]["timings"].items()), flush=True)
                 rounds.append(result)
-        finally:
-            _git("worktree", "remove", "--force", str(worktree))
     rows = []
     for name in rounds[0]["base"]["timings"]:
         base = [r["base"]["timings"][name] for r in rounds]
@@ -99,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"base": base_rev, "new": _git("rev-parse", "HEAD"), "new_diff": _git("diff", "--stat", "HEAD"),
+    payload = {"base": base_rev, "new": git("rev-parse", "HEAD"), "new_diff": git("diff", "--stat", "HEAD"),
                "bench_args": bench_args, "rounds": rounds, "rows": rows, "table": table,
                "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "command": " ".join([sys.argv[0], *argv])}
     write_json_atomic(out, payload)

@@ -29,15 +29,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from ab_revisions import REPO, checked_out, git  # the sibling script: one way to check a revision out
+
 from patchalign.atomic import write_json_atomic
 from patchalign.precision import resolve_precision
 from patchalign.speed.timing import cpu_info, load_average
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _git(*args: str) -> str:
-    return subprocess.run(["git", *args], cwd=REPO, check=True, capture_output=True, text=True).stdout.strip()
 
 
 def train_once(src: Path, preset: str, store: str, steps: int, overrides: list[str], run_dir: Path,
@@ -90,14 +86,12 @@ def main(argv: list[str] | None = None) -> int:
     precision = resolve_precision(args.precision, "cpu")
     common = ["log_every=1", "val_every=1000000", "checkpoint_every=1000000", "progress=false",
               f"precision={json.dumps(precision)}", *args.both]
-    base_rev = _git("rev-parse", args.base)
+    base_rev = git("rev-parse", args.base)
     store = str(Path(args.store).resolve())
     results: dict[str, dict] = {}
     with tempfile.TemporaryDirectory(prefix="patchalign-throughput-") as tmp:
         tmp = Path(tmp)
-        worktree = tmp / "base"
-        _git("worktree", "add", "--detach", str(worktree), base_rev)
-        try:
+        with checked_out(base_rev, tmp / "base") as worktree:
             trees = {"base": (worktree / "src", args.base_set), "new": (REPO / "src", args.new_set)}
             for fusion in [f for f in args.fusions.split(",") if f]:
                 rounds = []
@@ -124,8 +118,6 @@ def main(argv: list[str] | None = None) -> int:
                 results[fusion] = {"rounds": rounds, "base_step_s": base_s, "new_step_s": new_s,
                                    "base_samples_per_s": batch["base"] / base_s, "new_samples_per_s": batch["new"] / new_s,
                                    "speedup_median": statistics.median(ratios), "speedup_range": [min(ratios), max(ratios)]}
-        finally:
-            _git("worktree", "remove", "--force", str(worktree))
     lines = ["| fusion | base step (s) | new step (s) | samples/s base → new | new/base samples/s (median, range over rounds) |",
              "|---|---:|---:|---|---|"]
     for fusion, r in results.items():
@@ -136,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     table = "\n".join(lines)
     print()
     print(table)
-    payload = {"base": base_rev, "new": _git("rev-parse", "HEAD"), "new_diff": _git("diff", "--stat", "HEAD"),
+    payload = {"base": base_rev, "new": git("rev-parse", "HEAD"), "new_diff": git("diff", "--stat", "HEAD"),
                "preset": args.preset, "store": store, "steps": args.steps, "warmup": args.warmup,
                "threads": args.threads, "precision": precision, "common_overrides": common,
                "base_overrides": args.base_set, "new_overrides": args.new_set,
