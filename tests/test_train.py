@@ -28,7 +28,7 @@ from patchalign.policy.modeling import PatchAlignPolicy
 from patchalign.train import checkpoint as ckpt
 from patchalign.train.config import OptimConfig, TrainConfig, apply_overrides, load_preset, preset_names
 from patchalign.train.metrics import TRIVIAL_PREDICTORS, position_rotation_openness_errors, trivial_predictions
-from patchalign.train.trainer import Trainer, ema_decay_at, lr_factor
+from patchalign.train.trainer import Trainer, ema_decay_at, lr_factor, planned_schedule_end
 
 # 32² images, 128 points: small enough for ~0.2 s steps on one busy core.
 TINY = [
@@ -205,6 +205,84 @@ def test_the_first_ema_update_uses_the_effective_decay(store, tmp_path, warmup, 
     for name, value in trainer.ema.items():
         expected = decay * initial[name] + (1 - decay) * params[name].detach()
         torch.testing.assert_close(value, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_the_multi_tensor_adam_step_is_the_per_parameter_step(store, tmp_path):
+    # The trainer's Adam runs foreach (one kernel per term for all parameters); from the same
+    # (clipped) gradients and learning rates it must move the weights as torch's per-parameter
+    # loop does, over steps with warm-up and cosine.
+    trainer = Trainer(tiny_config(store, "max_steps=3", "checkpoint_every=100"), tmp_path)
+    params = list(trainer.policy.trainable_parameters())
+    group = trainer.optimizer.param_groups[0]
+    assert group["foreach"] is True
+    shadow = [p.detach().clone().requires_grad_(True) for p in params]
+    reference = torch.optim.Adam(shadow, lr=group["lr"], betas=group["betas"], weight_decay=group["weight_decay"],
+                                 foreach=False)
+    real_step = trainer.optimizer.step
+
+    def step_both(*args, **kwargs):
+        for s, p in zip(shadow, params):
+            s.grad = None if p.grad is None else p.grad.clone()
+        reference.param_groups[0]["lr"] = trainer.optimizer.param_groups[0]["lr"]
+        reference.step()
+        return real_step(*args, **kwargs)
+
+    trainer.optimizer.step = step_both
+    initial = [p.detach().clone() for p in params]
+    batches = trainer._batches()
+    for _ in range(3):
+        trainer.train_step(batches)
+    assert sum(not torch.equal(p.detach(), p0) for p, p0 in zip(params, initial)) > len(params) // 2
+    for s, p in zip(shadow, params):
+        torch.testing.assert_close(p.detach(), s.detach(), rtol=1e-6, atol=1e-7)
+
+
+def test_the_budget_plan_fits_the_steps_left_within_bounds():
+    # 1000 s left at 0.5 s/step: 0.97 * 1000 / 0.5 = 1940 steps after step 100
+    assert planned_schedule_end(100, 0.5, 1000.0, 6000) == 2040
+    assert planned_schedule_end(100, 0.5, 1000.0, 1500) == 1500  # never past max_steps
+    assert planned_schedule_end(100, 0.5, -5.0, 6000) == 101  # out of budget: end after this step
+    with pytest.raises(ValueError, match="seconds_per_step"):
+        planned_schedule_end(100, 0.0, 1000.0, 6000)
+
+
+def test_schedule_horizon_budget_needs_a_budget(store):
+    with pytest.raises(ValueError, match="time_budget_minutes"):
+        tiny_config(store, "schedule_horizon=\"budget\"")
+    with pytest.raises(ValueError, match="schedule_horizon"):
+        tiny_config(store, "schedule_horizon=\"steps\"", "time_budget_minutes=1")
+
+
+def test_a_budgeted_run_ends_its_schedule_where_the_budget_runs_out(store, tmp_path, monkeypatch):
+    # Every step takes exactly one second of a fake clock; a 30 s budget, no warm-up: the plan at
+    # step 20 (timed from step 1: 1 s/step) leaves 10 s, 0.97 * 10 -> 9 more steps: the schedule
+    # and the run end at step 29, the learning rate fully decayed, with max_steps far away.
+    import types
+
+    from patchalign.train import trainer as trainer_module
+
+    clock = {"t": 0.0}
+    monkeypatch.setattr(trainer_module, "time", types.SimpleNamespace(
+        monotonic=lambda: clock["t"], perf_counter=trainer_module.time.perf_counter))
+    sets = ("max_steps=1000", "time_budget_minutes=0.5", "schedule_horizon=\"budget\"", "optim.warmup_steps=0",
+            "optim.schedule=\"cosine\"", "optim.min_lr_ratio=0.1", "checkpoint_every=25", "val_every=25",
+            "log_every=1000")
+    trainer = Trainer(tiny_config(store, *sets), tmp_path)
+    real_step = trainer.train_step
+
+    def one_second_step(batches):
+        clock["t"] += 1.0
+        return real_step(batches)
+
+    trainer.train_step = one_second_step
+    summary = trainer.fit()
+    assert (summary["stopped_by"], summary["step"], summary["schedule_end"]) == ("planned_steps", 29, 29)
+    lr = trainer.config.optim.lr
+    assert trainer.scheduler.get_last_lr()[0] == pytest.approx(0.1 * lr)
+    # the plan is part of the training state: a resumed run keeps its schedule
+    resumed = Trainer(tiny_config(store, *sets), tmp_path, resume=tmp_path / "checkpoints" / "00000025")
+    assert resumed.step == 25 and resumed.schedule_end == 29
+    assert resumed.scheduler.get_last_lr()[0] == pytest.approx(lr * lr_factor(25, resumed.config.optim, 29))
 
 
 # --- validation beside trivial predictors ----------------------------------------------------

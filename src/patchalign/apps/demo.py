@@ -13,7 +13,8 @@ collection, continues unfinished training (from ``checkpoints/last``) and reuses
 evaluations. The default budget is 30 minutes on 2 cores: before training, one evaluation
 episode of an untrained policy is timed on this machine (the worst case: it runs the whole
 step limit), the evaluations are planned from it, and the rest is training, both variants side
-by side at one torch thread each. The numbers it prints are what a 30-minute CPU run gives,
+by side at one torch thread each; each trainer times its steps and ends its learning-rate
+schedule where its share runs out (at most 6000 steps), so a faster machine trains longer. The numbers it prints are what a 30-minute CPU run gives,
 not the paper's.
 """
 
@@ -37,6 +38,10 @@ EPISODE_STEPS = 200
 STARTUP_SECONDS = 90.0
 # Planned evaluation time is the probe's worst case times this (the machine's load varies).
 EVAL_MARGIN = 1.1
+# Training steps at most: each trainer plans its learning-rate schedule to end with its share of
+# the budget (schedule_horizon "budget"), up to this many steps, where 6000 steps did better on
+# these tasks than the preset's 2000 (RESULTS.md, sections 2 and 7).
+MAX_STEPS = 6000
 
 
 def _ensure_rendering() -> None:
@@ -173,8 +178,9 @@ def run_demo(args: argparse.Namespace) -> int:
           f"({EPISODE_STEPS} steps), so {len(tasks)} tasks x {args.episodes} episodes plan {eval_s / 60:.1f} min per "
           f"variant; {train_minutes:.1f} min of training per variant, "
           f"{'the variants side by side, one thread each' if parallel else 'one variant after the other'}")
+    overrides = ['schedule_horizon="budget"', f"max_steps={MAX_STEPS}", *(args.set or [])]
     jobs = [{"fusion": f, "store": str(store), "run_dir": str(out / "runs" / f), "minutes": train_minutes,
-             "seed": args.seed, "overrides": args.set or [], "tasks": tasks, "episodes": args.episodes,
+             "seed": args.seed, "overrides": overrides, "tasks": tasks, "episodes": args.episodes,
              "videos": args.videos, "progress": i == 0} for i, f in enumerate(variants)]
     if parallel:
         import multiprocessing

@@ -124,6 +124,9 @@ class OptimConfig:
         self.betas = tuple(float(b) for b in self.betas)
 
 
+SCHEDULE_HORIZONS = ("max_steps", "budget")
+
+
 @dataclass
 class TrainConfig:
     """One training run."""
@@ -136,6 +139,11 @@ class TrainConfig:
     """Optimiser steps (3DDA trained RLBench for 600k iterations)."""
     time_budget_minutes: float = 0.0
     """Stop (and checkpoint) after this much training time; 0 = no limit."""
+    schedule_horizon: str = "max_steps"
+    """Where the cosine learning-rate schedule ends: ``max_steps``, or ``budget`` (needs
+    ``time_budget_minutes``): once warm-up is over the trainer times its steps so far and ends the
+    schedule, and the run, at the steps that fit the budget left (at most ``max_steps``), so a
+    budgeted run finishes with its learning rate decayed instead of being cut off mid-schedule."""
     seed: int = 0
     precision: str = "fp32"
     """``fp32``, ``bf16`` (autocast on CPU and CUDA) or ``auto``: bf16 where the device multiplies
@@ -190,6 +198,10 @@ class TrainConfig:
             raise ValueError(f"feature_cache_dtype must be 'float32' or 'float16', got {self.feature_cache_dtype!r}")
         if self.num_threads < 0:
             raise ValueError(f"num_threads must be >= 0 (0 = torch's default), got {self.num_threads}")
+        if self.schedule_horizon not in SCHEDULE_HORIZONS:
+            raise ValueError(f"schedule_horizon must be one of {SCHEDULE_HORIZONS}, got {self.schedule_horizon!r}")
+        if self.schedule_horizon == "budget" and self.time_budget_minutes <= 0:
+            raise ValueError("schedule_horizon='budget' needs time_budget_minutes > 0 (the budget it plans for)")
         if self.time_budget_minutes < 0 or self.val_batches < 0:
             raise ValueError("time_budget_minutes and val_batches must be >= 0")
         if self.data.mode == "keypose" and self.model.horizon != 1:

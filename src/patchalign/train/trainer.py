@@ -55,6 +55,7 @@ from patchalign.data.augment import rescale_rgb_pcd, translate_poses, translatio
 from patchalign.configuration import WEIGHTS_NAME
 from patchalign.locks import LockHeld, exclusive_lock
 from patchalign.policy.modeling import PatchAlignPolicy
+from patchalign.host_memory import retain_freed_memory
 from patchalign.precision import autocast, resolve_precision
 from patchalign.train import checkpoint as ckpt
 from patchalign.train.config import OptimConfig, TrainConfig
@@ -122,6 +123,24 @@ def lr_factor(step: int, optim: OptimConfig, max_steps: int) -> float:
     return 1.0
 
 
+# schedule_horizon="budget": plan once the warm-up is over (and at least this many steps are
+# timed), then again at every validation, from the seconds per step of this call so far.
+MIN_TIMED_STEPS = 20
+# The plan's share of the budget left: load varies, and the run's final validation and
+# checkpoint come after its last step.
+PLAN_MARGIN = 0.97
+
+
+def planned_schedule_end(step: int, seconds_per_step: float, budget_left_s: float, max_steps: int,
+                         margin: float = PLAN_MARGIN) -> int:
+    """The step where a budgeted run's schedule (and the run) ends: ``step`` plus the steps
+    that fit ``margin * budget_left_s`` at ``seconds_per_step``, within ``[step + 1, max_steps]``."""
+    if seconds_per_step <= 0 or not math.isfinite(seconds_per_step):
+        raise ValueError(f"seconds_per_step must be a positive number, got {seconds_per_step}")
+    fits = int(max(0.0, margin * budget_left_s) // seconds_per_step)
+    return max(step + 1, min(max_steps, step + fits))
+
+
 def ema_decay_at(update: int, decay: float, warmup: bool) -> float:
     """EMA decay of the ``update``-th EMA update (1-based).
 
@@ -174,6 +193,8 @@ class Trainer:
         self.device = resolve_device(config.device, self.local_rank)
         # "auto" becomes fp32 or bf16 here, by what this device multiplies natively.
         self.precision = resolve_precision(config.precision, self.device)
+        if self.device.type == "cpu":
+            retain_freed_memory()  # the same numbers, fewer page faults per step (host_memory)
         if config.num_threads:
             torch.set_num_threads(config.num_threads)
         if self.world_size > 1 and not dist.is_initialized():
@@ -181,6 +202,8 @@ class Trainer:
         self.is_main = self.rank == 0
         self._stop = _Stop()
         torch.manual_seed(config.seed)
+        # The cosine's end: max_steps, or where the budget plan puts it (schedule_horizon="budget").
+        self.schedule_end = config.max_steps
         self._build_data()
         self._build_model()
         self.step = 0
@@ -257,7 +280,10 @@ class Trainer:
                              **no_buffer_sync)
         params = self.policy.trainable_parameters()
         opt_cls = torch.optim.AdamW if cfg.optim.optimizer == "adamw" else torch.optim.Adam
-        self.optimizer = opt_cls(params, lr=cfg.optim.lr, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay)
+        # foreach: one multi-tensor kernel per update term instead of one per parameter (torch's
+        # default only on GPUs; on a CPU the per-parameter loop is mostly dispatch overhead).
+        self.optimizer = opt_cls(params, lr=cfg.optim.lr, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay,
+                                 foreach=True)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.ema = None
         if cfg.optim.ema:
@@ -270,7 +296,7 @@ class Trainer:
         return self.step if self.ema is not None else 0
 
     def _lr_factor(self, step: int) -> float:
-        return lr_factor(step, self.config.optim, self.config.max_steps)
+        return lr_factor(step, self.config.optim, self.schedule_end)
 
     # --- batches ------------------------------------------------------------------------
     def _batches(self) -> Iterator[dict[str, Any]]:
@@ -383,8 +409,11 @@ class Trainer:
         checkpoint), so an interrupted run that resumes gets what was left of it. The run folder
         takes one trainer at a time: a second process training into it is refused.
 
-        Returns a summary: ``step``, ``stopped_by`` (``max_steps`` | ``time_budget`` |
-        ``signal``) and the last validation metrics.
+        With ``schedule_horizon="budget"`` the run ends where the budget plan puts the end of
+        its learning-rate schedule (:meth:`_plan_schedule`).
+
+        Returns a summary: ``step``, ``stopped_by`` (``max_steps`` | ``planned_steps`` |
+        ``time_budget`` | ``signal``), ``schedule_end`` and the last validation metrics.
         """
         if not self.is_main:
             return self._fit()
@@ -413,8 +442,9 @@ class Trainer:
         progress = metrics.progress(cfg.max_steps, self.step) if cfg.progress else None
         stopped_by = "max_steps"
         last_val: dict[str, float] = {}
+        timed_from: tuple[int, float] | None = None  # (step, train seconds) after this call's first step
         with self._stop:
-            while self.step < cfg.max_steps:
+            while self.step < self.schedule_end:
                 tic = time.perf_counter()
                 terms, grad_norm = self.train_step(batches)
                 dt = time.perf_counter() - tic
@@ -430,9 +460,15 @@ class Trainer:
                     progress.update(1)
                     progress.set_postfix(loss=f"{terms['loss']:.3f}", sps=f"{global_batch / dt:.1f}")
                 self.train_seconds = earlier + time.monotonic() - started
+                if timed_from is None:
+                    timed_from = (self.step, self.train_seconds)  # the first step carries one-time costs
                 stop, out_of_time = self._agree_to_stop(budget > 0 and self.train_seconds >= budget)
-                finishing = self.step >= cfg.max_steps or out_of_time or stop
+                finishing = self.step >= self.schedule_end or out_of_time or stop
                 validating = self.step % cfg.val_every == 0 or finishing
+                if cfg.schedule_horizon == "budget" and not finishing and (
+                        self.step == max(cfg.optim.warmup_steps, MIN_TIMED_STEPS) or
+                        (validating and self.step > max(cfg.optim.warmup_steps, MIN_TIMED_STEPS))):
+                    self._plan_schedule(timed_from, budget)
                 is_best = False
                 if validating and self.is_main:  # only rank 0 uses the result (logs, best checkpoint)
                     last_val = self.validate()
@@ -447,14 +483,35 @@ class Trainer:
                 if out_of_time:
                     stopped_by = "time_budget"
                     break
+            else:
+                if self.schedule_end < cfg.max_steps:
+                    stopped_by = "planned_steps"
         if progress is not None:
             progress.close()
         metrics.close()
         if self.world_size > 1:
             dist.barrier()
-        summary = {"step": self.step, "stopped_by": stopped_by, "precision": self.precision, **last_val}
+        summary = {"step": self.step, "stopped_by": stopped_by, "schedule_end": self.schedule_end,
+                   "precision": self.precision, **last_val}
         log.info("training stopped at step %d (%s)", self.step, stopped_by)
         return summary
+
+    def _plan_schedule(self, timed_from: tuple[int, float], budget_s: float) -> None:
+        """End the schedule where the budget left runs out at this call's seconds per step
+        (validations and checkpoints included); all ranks agree (rank 0's plan)."""
+        steps = self.step - timed_from[0]
+        if steps < 1:
+            return
+        seconds_per_step = (self.train_seconds - timed_from[1]) / steps
+        end = planned_schedule_end(self.step, seconds_per_step, budget_s - self.train_seconds, self.config.max_steps)
+        if self.world_size > 1:
+            t = torch.tensor([end], device=self.device)
+            dist.broadcast(t, src=0)
+            end = int(t)
+        if end != self.schedule_end and self.is_main:
+            log.info("schedule planned to end at step %d (%.3f s/step, %.1f min of the budget left)", end,
+                     seconds_per_step, (budget_s - self.train_seconds) / 60)
+        self.schedule_end = end
 
     def _is_best(self, values: dict[str, float]) -> bool:
         metric = self.config.best_metric
@@ -471,10 +528,9 @@ class Trainer:
             return
         # Called before the step count moves on: this is update number step + 1.
         decay = ema_decay_at(self.step + 1, self.config.optim.ema_decay, self.config.optim.ema_warmup)
+        pairs = [(self.ema[name], param.detach()) for name, param in self.policy.named_parameters() if name in self.ema]
         with torch.no_grad():
-            for name, param in self.policy.named_parameters():
-                if name in self.ema:
-                    self.ema[name].lerp_(param.detach(), 1 - decay)
+            torch._foreach_lerp_([e for e, _ in pairs], [p for _, p in pairs], 1 - decay)
 
     @contextlib.contextmanager
     def _ema_weights(self):
@@ -548,6 +604,7 @@ class Trainer:
             "step": self.step,
             "samples_consumed": self.samples_consumed,
             "train_seconds": self.train_seconds,
+            "schedule_end": self.schedule_end,
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "ema": self.ema,
@@ -604,6 +661,8 @@ class Trainer:
         self.step = int(state["step"])
         self.samples_consumed = int(state["samples_consumed"])
         self.train_seconds = float(state.get("train_seconds", 0.0))  # absent before the budget was kept
+        if self.config.schedule_horizon == "budget":  # the plan so far (max_steps may have changed)
+            self.schedule_end = min(int(state.get("schedule_end", self.config.max_steps)), self.config.max_steps)
         self.best_value = float(state.get("best_value", math.inf))
         self.history = list(state.get("history", []))
         rng = state["rng"]
