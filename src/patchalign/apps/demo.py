@@ -207,7 +207,8 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"| {task} | " + " | ".join(f"{100 * by_task[n][task].mean:.0f}" for n in results) + " |")
     print("| **mean** | " + " | ".join(f"{100 * a.mean:.1f}" for a in aggregates.values()) + " |")
     steps = ", ".join(f"{n} {r['meta'].get('train_steps')}" for n, r in results.items())
-    print(f"training steps: {steps}")
+    print(f"training steps: {steps} (the same training time per variant, not the same steps: a faster "
+          f"variant trains more)")
     print(f"\ntotal time {(time.monotonic() - started) / 60:.1f} min of a {args.budget_minutes:.0f}-minute budget; "
           f"everything is in {out}")
     return 0
