@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
 
 import pytest
 
-from patchalign.apps.demo import STARTUP_SECONDS, plan_training_minutes
+from patchalign.apps.demo import MAX_STEPS, STARTUP_SECONDS, plan_training_minutes
 
 
 def test_training_gets_what_the_evaluations_and_start_up_leave():
@@ -38,4 +39,12 @@ def test_demo_runs_within_its_budget(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "| drawer-close-v3 |" in proc.stdout and "training steps: patchalign" in proc.stdout, proc.stdout
     assert (tmp_path / "demo" / "runs" / "baseline" / "eval" / "results.json").is_file()
+    # each trainer plans its schedule from its share of the budget, up to the demo's cap (the plan
+    # itself, after warm-up, is tested in test_train.py; this budget may end inside the warm-up)
+    for variant in ("patchalign", "baseline"):
+        run = tmp_path / "demo" / "runs" / variant
+        config = json.loads((run / "train_config.json").read_text())
+        assert (config["schedule_horizon"], config["max_steps"]) == ("budget", MAX_STEPS)
+        summary = json.loads((run / "train_summary.json").read_text())
+        assert summary["step"] <= summary["schedule_end"] <= MAX_STEPS, summary
     assert wall < 1.1 * budget_minutes * 60 + 30, wall  # + the interpreter's own start
