@@ -14,8 +14,8 @@ evaluations. The default budget is 30 minutes on 2 cores: before training, one e
 episode of an untrained policy is timed on this machine (the worst case: it runs the whole
 step limit), the evaluations are planned from it, and the rest is training, both variants side
 by side at one torch thread each; each trainer times its steps and ends its learning-rate
-schedule where its share runs out (at most 6000 steps), so a faster machine trains longer. The numbers it prints are what a 30-minute CPU run gives,
-not the paper's.
+schedule where its share runs out (at most 6000 steps), so a faster machine trains longer. The
+numbers it prints are what a 30-minute CPU run gives, not the paper's.
 """
 
 from __future__ import annotations

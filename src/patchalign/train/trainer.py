@@ -443,6 +443,7 @@ class Trainer:
         stopped_by = "max_steps"
         last_val: dict[str, float] = {}
         timed_from: tuple[int, float] | None = None  # (step, train seconds) after this call's first step
+        first_plan = max(cfg.optim.warmup_steps, MIN_TIMED_STEPS)  # budget plans: here, then at validations
         with self._stop:
             while self.step < self.schedule_end:
                 tic = time.perf_counter()
@@ -466,8 +467,7 @@ class Trainer:
                 finishing = self.step >= self.schedule_end or out_of_time or stop
                 validating = self.step % cfg.val_every == 0 or finishing
                 if cfg.schedule_horizon == "budget" and not finishing and (
-                        self.step == max(cfg.optim.warmup_steps, MIN_TIMED_STEPS) or
-                        (validating and self.step > max(cfg.optim.warmup_steps, MIN_TIMED_STEPS))):
+                        self.step == first_plan or (validating and self.step > first_plan)):
                     self._plan_schedule(timed_from, budget)
                 is_best = False
                 if validating and self.is_main:  # only rank 0 uses the result (logs, best checkpoint)
@@ -483,9 +483,8 @@ class Trainer:
                 if out_of_time:
                     stopped_by = "time_budget"
                     break
-            else:
-                if self.schedule_end < cfg.max_steps:
-                    stopped_by = "planned_steps"
+        if stopped_by == "max_steps" and self.schedule_end < cfg.max_steps:
+            stopped_by = "planned_steps"
         if progress is not None:
             progress.close()
         metrics.close()
