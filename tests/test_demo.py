@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from patchalign.apps.demo import MAX_STEPS, STARTUP_SECONDS, plan_training_minutes
+from patchalign.apps.demo import MAX_STEPS, SCHEDULE_PLANS, STARTUP_SECONDS, plan_training_minutes
 
 
 def test_training_gets_what_the_evaluations_and_start_up_leave():
@@ -45,6 +45,8 @@ def test_demo_runs_within_its_budget(tmp_path):
         run = tmp_path / "demo" / "runs" / variant
         config = json.loads((run / "train_config.json").read_text())
         assert (config["schedule_horizon"], config["max_steps"]) == ("budget", MAX_STEPS)
+        # both publish their plans to one folder, so both end at the slower one's
+        assert config["schedule_peers"] == str(tmp_path / "demo" / "runs" / SCHEDULE_PLANS)
         summary = json.loads((run / "train_summary.json").read_text())
         assert summary["step"] <= summary["schedule_end"] <= MAX_STEPS, summary
     assert wall < 1.1 * budget_minutes * 60 + 30, wall  # + the interpreter's own start

@@ -253,10 +253,13 @@ def test_schedule_horizon_budget_needs_a_budget(store):
         tiny_config(store, "schedule_horizon=\"steps\"", "time_budget_minutes=1")
 
 
-def test_a_budgeted_run_ends_its_schedule_where_the_budget_runs_out(store, tmp_path, monkeypatch):
-    # Every step takes exactly one second of a fake clock; a 30 s budget, no warm-up: the plan at
-    # step 20 (timed from step 1: 1 s/step) leaves 10 s, 0.97 * 10 -> 9 more steps: the schedule
-    # and the run end at step 29, the learning rate fully decayed, with max_steps far away.
+BUDGET_PLAN_SETS = ("max_steps=1000", "time_budget_minutes=0.5", "schedule_horizon=\"budget\"",
+                    "optim.warmup_steps=0", "optim.schedule=\"cosine\"", "optim.min_lr_ratio=0.1",
+                    "checkpoint_every=25", "val_every=25", "log_every=1000")
+
+
+def _one_second_steps(trainer, monkeypatch):
+    """Make every training step of ``trainer`` take exactly one second of a fake clock."""
     import types
 
     from patchalign.train import trainer as trainer_module
@@ -264,10 +267,6 @@ def test_a_budgeted_run_ends_its_schedule_where_the_budget_runs_out(store, tmp_p
     clock = {"t": 0.0}
     monkeypatch.setattr(trainer_module, "time", types.SimpleNamespace(
         monotonic=lambda: clock["t"], perf_counter=trainer_module.time.perf_counter))
-    sets = ("max_steps=1000", "time_budget_minutes=0.5", "schedule_horizon=\"budget\"", "optim.warmup_steps=0",
-            "optim.schedule=\"cosine\"", "optim.min_lr_ratio=0.1", "checkpoint_every=25", "val_every=25",
-            "log_every=1000")
-    trainer = Trainer(tiny_config(store, *sets), tmp_path)
     real_step = trainer.train_step
 
     def one_second_step(batches):
@@ -275,14 +274,61 @@ def test_a_budgeted_run_ends_its_schedule_where_the_budget_runs_out(store, tmp_p
         return real_step(batches)
 
     trainer.train_step = one_second_step
+    return trainer
+
+
+def test_a_budgeted_run_ends_its_schedule_where_the_budget_runs_out(store, tmp_path, monkeypatch):
+    # Every step takes one second; a 30 s budget, no warm-up: the plan at step 20 (timed from
+    # step 1: 1 s/step) leaves 10 s, 0.97 * 10 -> 9 more steps: the schedule and the run end at
+    # step 29, the learning rate fully decayed, with max_steps far away.
+    trainer = _one_second_steps(Trainer(tiny_config(store, *BUDGET_PLAN_SETS), tmp_path), monkeypatch)
     summary = trainer.fit()
     assert (summary["stopped_by"], summary["step"], summary["schedule_end"]) == ("planned_steps", 29, 29)
     lr = trainer.config.optim.lr
     assert trainer.scheduler.get_last_lr()[0] == pytest.approx(0.1 * lr)
     # the plan is part of the training state: a resumed run keeps its schedule
-    resumed = Trainer(tiny_config(store, *sets), tmp_path, resume=tmp_path / "checkpoints" / "00000025")
+    resumed = Trainer(tiny_config(store, *BUDGET_PLAN_SETS), tmp_path, resume=tmp_path / "checkpoints" / "00000025")
     assert resumed.step == 25 and resumed.schedule_end == 29
     assert resumed.scheduler.get_last_lr()[0] == pytest.approx(lr * lr_factor(25, resumed.config.optim, 29))
+
+
+def test_budget_plans_shared_by_peers_end_at_the_slowest_plan(store, tmp_path, monkeypatch):
+    from patchalign.train.schedule_peers import plan_path, publish_plan, published_plans
+
+    peers = tmp_path / "plans"
+    publish_plan(peers, tmp_path / "slower_variant", 23)  # a peer that fits fewer steps in the budget
+    run_dir = tmp_path / "run"
+    trainer = _one_second_steps(Trainer(tiny_config(store, *BUDGET_PLAN_SETS, f"schedule_peers={json.dumps(str(peers))}"),
+                                        run_dir), monkeypatch)
+    summary = trainer.fit()
+    # its own plan (29, the test above) is published, but it ends at the peer's, lr fully decayed
+    assert (summary["stopped_by"], summary["step"], summary["schedule_end"]) == ("planned_steps", 23, 23)
+    assert trainer.scheduler.get_last_lr()[0] == pytest.approx(0.1 * trainer.config.optim.lr)
+    assert published_plans(peers) == {str((tmp_path / "slower_variant").resolve()): 23, str(run_dir.resolve()): 29}
+    # the peer's plan goes up (its machine got faster): the group follows it
+    publish_plan(peers, tmp_path / "slower_variant", 40)
+    from patchalign.train.schedule_peers import shared_schedule_end
+
+    assert shared_schedule_end(peers, run_dir, 29, step=20) == 29
+    assert shared_schedule_end(peers, run_dir, 29, step=35) == 36  # already past the group's end
+    plan_path(peers, tmp_path / "x").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="not a schedule plan"):
+        published_plans(peers)
+    with pytest.raises(ValueError, match="schedule_peers"):
+        tiny_config(store, f"schedule_peers={json.dumps(str(peers))}")
+
+
+def test_a_run_stopped_by_its_budget_publishes_the_steps_it_reached(store, tmp_path, monkeypatch):
+    from patchalign.train.schedule_peers import published_plans
+
+    peers = tmp_path / "plans"
+    # max_steps beyond what 30 one-second steps allow and no plan before the budget runs out
+    # (warm-up longer than the budget): the budget clock stops it at step 30
+    sets = (*BUDGET_PLAN_SETS, "optim.warmup_steps=40", f"schedule_peers={json.dumps(str(peers))}")
+    trainer = _one_second_steps(Trainer(tiny_config(store, *sets), tmp_path / "run"), monkeypatch)
+    summary = trainer.fit()
+    assert (summary["stopped_by"], summary["step"]) == ("time_budget", 30)
+    assert published_plans(peers) == {str((tmp_path / "run").resolve()): 30}
 
 
 # --- validation beside trivial predictors ----------------------------------------------------

@@ -13,9 +13,11 @@ collection, continues unfinished training (from ``checkpoints/last``) and reuses
 evaluations. The default budget is 30 minutes on 2 cores: before training, one evaluation
 episode of an untrained policy is timed on this machine (the worst case: it runs the whole
 step limit), the evaluations are planned from it, and the rest is training, both variants side
-by side at one torch thread each; each trainer times its steps and ends its learning-rate
-schedule where its share runs out (at most 6000 steps), so a faster machine trains longer. The
-numbers it prints are what a 30-minute CPU run gives, not the paper's.
+by side at one torch thread each; each trainer times its steps and plans the end of its
+learning-rate schedule where its share runs out (at most 6000 steps), so a faster machine
+trains longer, and both variants train the smaller of the two plans (the slower variant's), so
+they are compared at equal steps. The numbers it prints are what a 30-minute CPU run gives, not
+the paper's.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ EVAL_MARGIN = 1.1
 # the budget (schedule_horizon "budget"), up to this many steps, where 6000 steps did better on
 # these tasks than the preset's 2000 (RESULTS.md, sections 2 and 7).
 MAX_STEPS = 6000
+# Where the variants' trainers publish their budget plans (TrainConfig.schedule_peers), under runs/.
+SCHEDULE_PLANS = "schedule_plans"
 
 
 def _ensure_rendering() -> None:
@@ -178,7 +182,10 @@ def run_demo(args: argparse.Namespace) -> int:
           f"({EPISODE_STEPS} steps), so {len(tasks)} tasks x {args.episodes} episodes plan {eval_s / 60:.1f} min per "
           f"variant; {train_minutes:.1f} min of training per variant, "
           f"{'the variants side by side, one thread each' if parallel else 'one variant after the other'}")
-    overrides = ['schedule_horizon="budget"', f"max_steps={MAX_STEPS}", *(args.set or [])]
+    overrides = ['schedule_horizon="budget"', f"max_steps={MAX_STEPS}"]
+    if len(variants) > 1:  # compared at equal steps: both end at the slower variant's plan
+        overrides.append(f"schedule_peers={json.dumps(str(out / 'runs' / SCHEDULE_PLANS))}")
+    overrides += args.set or []
     jobs = [{"fusion": f, "store": str(store), "run_dir": str(out / "runs" / f), "minutes": train_minutes,
              "seed": args.seed, "overrides": overrides, "tasks": tasks, "episodes": args.episodes,
              "videos": args.videos, "progress": i == 0} for i, f in enumerate(variants)]
@@ -207,8 +214,9 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"| {task} | " + " | ".join(f"{100 * by_task[n][task].mean:.0f}" for n in results) + " |")
     print("| **mean** | " + " | ".join(f"{100 * a.mean:.1f}" for a in aggregates.values()) + " |")
     steps = ", ".join(f"{n} {r['meta'].get('train_steps')}" for n, r in results.items())
-    print(f"training steps: {steps} (the same training time per variant, not the same steps: a faster "
-          f"variant trains more)")
+    if len(results) > 1:
+        print(f"training steps: {steps} (each variant planned the steps that fit its share of the budget; "
+              f"both train the smaller plan, the slower variant's)")
     print(f"\ntotal time {(time.monotonic() - started) / 60:.1f} min of a {args.budget_minutes:.0f}-minute budget; "
           f"everything is in {out}")
     return 0

@@ -127,7 +127,8 @@ def register(subparsers) -> None:
     train.add_argument("--resume", help="a run folder (continues from its checkpoints/last) or a checkpoint folder")
     train.add_argument("--budget-minutes", type=float,
                        help="stop after this much training time (with --set schedule_horizon=\"budget\" the "
-                            "learning-rate schedule is planned to end with it)")
+                            "learning-rate schedule is planned to end with it; runs given one --set schedule_peers=FOLDER "
+                            "all end at the slowest one's plan)")
     train.set_defaults(func=run_train)
 
     cache = subparsers.add_parser("cache-features", help="precompute frozen CLIP features of a store")

@@ -144,6 +144,10 @@ class TrainConfig:
     ``time_budget_minutes``): once warm-up is over the trainer times its steps so far and ends the
     schedule, and the run, at the steps that fit the budget left (at most ``max_steps``), so a
     budgeted run finishes with its learning rate decayed instead of being cut off mid-schedule."""
+    schedule_peers: str = ""
+    """With ``schedule_horizon="budget"``: a folder shared by runs that should train the same
+    steps (variants compared under one budget); each publishes its plan there and ends at the
+    smallest plan of them all, the slowest run's (``patchalign.train.schedule_peers``). Empty: off."""
     seed: int = 0
     precision: str = "fp32"
     """``fp32``, ``bf16`` (autocast on CPU and CUDA) or ``auto``: bf16 where the device multiplies
@@ -202,6 +206,8 @@ class TrainConfig:
             raise ValueError(f"schedule_horizon must be one of {SCHEDULE_HORIZONS}, got {self.schedule_horizon!r}")
         if self.schedule_horizon == "budget" and self.time_budget_minutes <= 0:
             raise ValueError("schedule_horizon='budget' needs time_budget_minutes > 0 (the budget it plans for)")
+        if self.schedule_peers and self.schedule_horizon != "budget":
+            raise ValueError("schedule_peers shares budget plans: it needs schedule_horizon='budget'")
         if self.time_budget_minutes < 0 or self.val_batches < 0:
             raise ValueError("time_budget_minutes and val_batches must be >= 0")
         if self.data.mode == "keypose" and self.model.horizon != 1:

@@ -59,6 +59,7 @@ from patchalign.host_memory import retain_freed_memory
 from patchalign.precision import autocast, resolve_precision
 from patchalign.train import checkpoint as ckpt
 from patchalign.train.config import OptimConfig, TrainConfig
+from patchalign.train.schedule_peers import publish_plan, shared_schedule_end
 from patchalign.train.metrics import (
     MetricLogger,
     beats_trivial_flags,
@@ -485,6 +486,10 @@ class Trainer:
                     break
         if stopped_by == "max_steps" and self.schedule_end < cfg.max_steps:
             stopped_by = "planned_steps"
+        if stopped_by == "time_budget" and cfg.schedule_peers and self.is_main:
+            # The budget ran out before the plan: peers that plan after this (a variant trained
+            # next) end at the steps this run reached.
+            publish_plan(Path(cfg.schedule_peers), self.out_dir, self.step)
         if progress is not None:
             progress.close()
         metrics.close()
@@ -497,19 +502,24 @@ class Trainer:
 
     def _plan_schedule(self, timed_from: tuple[int, float], budget_s: float) -> None:
         """End the schedule where the budget left runs out at this call's seconds per step
-        (validations and checkpoints included); all ranks agree (rank 0's plan)."""
+        (validations and checkpoints included), or at a slower peer's plan (``schedule_peers``);
+        all ranks agree (rank 0's plan)."""
         steps = self.step - timed_from[0]
         if steps < 1:
             return
         seconds_per_step = (self.train_seconds - timed_from[1]) / steps
-        end = planned_schedule_end(self.step, seconds_per_step, budget_s - self.train_seconds, self.config.max_steps)
+        own = end = planned_schedule_end(self.step, seconds_per_step, budget_s - self.train_seconds,
+                                         self.config.max_steps)
+        if self.config.schedule_peers and self.is_main:
+            end = shared_schedule_end(Path(self.config.schedule_peers), self.out_dir, own, self.step)
         if self.world_size > 1:
             t = torch.tensor([end], device=self.device)
             dist.broadcast(t, src=0)
             end = int(t)
         if end != self.schedule_end and self.is_main:
-            log.info("schedule planned to end at step %d (%.3f s/step, %.1f min of the budget left)", end,
-                     seconds_per_step, (budget_s - self.train_seconds) / 60)
+            log.info("schedule planned to end at step %d (%.3f s/step, %.1f min of the budget left%s)", end,
+                     seconds_per_step, (budget_s - self.train_seconds) / 60,
+                     f"; this run's own plan {own}, a slower peer's is smaller" if end < own else "")
         self.schedule_end = end
 
     def _is_best(self, values: dict[str, float]) -> bool:
