@@ -73,6 +73,20 @@ def test_known_errors_on_straight_line_motion():
         assert errors[name]["openness_accuracy"].tolist() == [0.5, 1.0]
 
 
+def test_openness_accuracy_counts_an_undecided_target_as_right():
+    # targets: close (0), open (1), no command (0.5, Meta-World reach's grab effort 0)
+    target = torch.zeros(1, 3, 8)
+    target[..., 3:7] = torch.tensor([0.0, 0.0, 0.0, 1.0])
+    target[0, :, 7] = torch.tensor([0.0, 1.0, 0.5])
+    pred = target.clone()
+    pred[0, :, 7] = torch.tensor([0.9, 0.9, 0.9])  # wrong, right, either is right
+    assert position_rotation_openness_errors(pred, target)["openness_accuracy"].tolist() == [pytest.approx(2 / 3)]
+    pred[0, 2, 7] = 0.1
+    assert position_rotation_openness_errors(pred, target)["openness_accuracy"].tolist() == [pytest.approx(2 / 3)]
+    pred[0, 0, 7] = 0.2
+    assert position_rotation_openness_errors(pred, target)["openness_accuracy"].tolist() == [1.0]
+
+
 def test_constant_velocity_extrapolates_linearly_and_needs_two_poses():
     history, _ = straight_line_batch()
     pred = constant_velocity_actions(history, L)

@@ -23,15 +23,23 @@ from patchalign.geometry import quaternion_angle_distance
 log = logging.getLogger(__name__)
 
 
+# A target openness this close to the 0.5 threshold is no gripper command (Meta-World's expert
+# gives grab effort 0 on reach: openness 0.5): either side of the threshold is right for it.
+UNDECIDED_OPENNESS = 1e-3
+
+
 def position_rotation_openness_errors(pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
     """Per-sample errors of predicted actions ``(B, L, 8)`` against targets ``(B, L, 8)``.
 
     Returns ``(B,)`` tensors: ``position_error_cm`` (mean over L of the Euclidean error, cm),
-    ``rotation_error_deg`` (mean geodesic angle) and ``openness_accuracy`` (thresholded at 0.5).
+    ``rotation_error_deg`` (mean geodesic angle) and ``openness_accuracy`` (the share of the L
+    poses whose openness falls on the target's side of 0.5; a target at 0.5, which commands
+    neither side, counts as right).
     """
     pos = (pred[..., :3] - target[..., :3]).norm(dim=-1).mean(-1) * 100
     rot = torch.rad2deg(quaternion_angle_distance(pred[..., 3:7], target[..., 3:7], order="xyzw")).mean(-1)
-    opened = ((pred[..., 7] > 0.5) == (target[..., 7] > 0.5)).float().mean(-1)
+    undecided = (target[..., 7] - 0.5).abs() < UNDECIDED_OPENNESS
+    opened = (((pred[..., 7] > 0.5) == (target[..., 7] > 0.5)) | undecided).float().mean(-1)
     return {"position_error_cm": pos, "rotation_error_deg": rot, "openness_accuracy": opened}
 
 
