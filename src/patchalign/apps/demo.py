@@ -214,9 +214,9 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"| {task} | " + " | ".join(f"{100 * by_task[n][task].mean:.0f}" for n in results) + " |")
     print("| **mean** | " + " | ".join(f"{100 * a.mean:.1f}" for a in aggregates.values()) + " |")
     steps = ", ".join(f"{n} {r['meta'].get('train_steps')}" for n, r in results.items())
-    if len(results) > 1:
-        print(f"training steps: {steps} (each variant planned the steps that fit its share of the budget; "
-              f"both train the smaller plan, the slower variant's)")
+    shared = (" (each variant planned the steps that fit its share of the budget; both train the smaller "
+              "plan, the slower variant's)") if len(results) > 1 else ""
+    print(f"training steps: {steps}{shared}")
     print(f"\ntotal time {(time.monotonic() - started) / 60:.1f} min of a {args.budget_minutes:.0f}-minute budget; "
           f"everything is in {out}")
     return 0
