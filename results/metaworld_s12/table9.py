@@ -8,8 +8,8 @@ R = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("/work/main/results")
 # training metrics SESSION/runs/NAME.
 RUNS = {
     "3DDA baseline": [("metaworld_s7", "mw5L_baseline_s0"), ("metaworld_s7", "mw5L_baseline_s1")],
-    "Ex0 patch grid": [("metaworld_s13", "mw5L_patch_grid_s0")],
-    "Ex1 global token": [("metaworld_s12", "mw5L_global_token_s0")],
+    "Ex0 patch grid": [("metaworld_s13", "mw5L_patch_grid_s0"), ("metaworld_s15", "mw5L_patch_grid_s1")],
+    "Ex1 global token": [("metaworld_s12", "mw5L_global_token_s0"), ("metaworld_s15", "mw5L_global_token_s1")],
     "Ex2 global injection": [("metaworld_s12", "mw5L_global_injection_s0"), ("metaworld_s13", "mw5L_global_injection_s1")],
     "PatchAlign": [("metaworld_s7", "mw5L_patchalign_s0"), ("metaworld_s7", "mw5L_patchalign_s1")],
 }
