@@ -301,14 +301,15 @@ def test_budget_plans_shared_by_peers_end_at_the_slowest_plan(store, tmp_path, m
     trainer = _one_second_steps(Trainer(tiny_config(store, *BUDGET_PLAN_SETS, f"schedule_peers={json.dumps(str(peers))}"),
                                         run_dir), monkeypatch)
     summary = trainer.fit()
-    # its own plan (29, the test above) is published, but it ends at the peer's, lr fully decayed
+    # it published its own plan (29, the test above) but ends at the peer's, lr fully decayed,
+    # and once finished publishes the step it ended at
     assert (summary["stopped_by"], summary["step"], summary["schedule_end"]) == ("planned_steps", 23, 23)
     assert trainer.scheduler.get_last_lr()[0] == pytest.approx(0.1 * trainer.config.optim.lr)
-    assert published_plans(peers) == {str((tmp_path / "slower_variant").resolve()): 23, str(run_dir.resolve()): 29}
-    # the peer's plan goes up (its machine got faster): the group follows it
-    publish_plan(peers, tmp_path / "slower_variant", 40)
+    assert published_plans(peers) == {str((tmp_path / "slower_variant").resolve()): 23, str(run_dir.resolve()): 23}
+    # a peer's plan goes up (its machine got faster): the group follows it
     from patchalign.train.schedule_peers import shared_schedule_end
 
+    publish_plan(peers, tmp_path / "slower_variant", 40)
     assert shared_schedule_end(peers, run_dir, 29, step=20) == 29
     assert shared_schedule_end(peers, run_dir, 29, step=35) == 36  # already past the group's end
     plan_path(peers, tmp_path / "x").write_text("[1, 2]")
@@ -318,8 +319,8 @@ def test_budget_plans_shared_by_peers_end_at_the_slowest_plan(store, tmp_path, m
         tiny_config(store, f"schedule_peers={json.dumps(str(peers))}")
 
 
-def test_a_run_stopped_by_its_budget_publishes_the_steps_it_reached(store, tmp_path, monkeypatch):
-    from patchalign.train.schedule_peers import published_plans
+def test_a_finished_run_binds_its_peers_to_the_steps_it_reached(store, tmp_path, monkeypatch):
+    from patchalign.train.schedule_peers import published_plans, shared_schedule_end
 
     peers = tmp_path / "plans"
     # max_steps beyond what 30 one-second steps allow and no plan before the budget runs out
@@ -329,6 +330,8 @@ def test_a_run_stopped_by_its_budget_publishes_the_steps_it_reached(store, tmp_p
     summary = trainer.fit()
     assert (summary["stopped_by"], summary["step"]) == ("time_budget", 30)
     assert published_plans(peers) == {str((tmp_path / "run").resolve()): 30}
+    # a peer planning after it (trained next, or on a core this run freed) ends there too
+    assert shared_schedule_end(peers, tmp_path / "next", 45, step=20) == 30
 
 
 # --- validation beside trivial predictors ----------------------------------------------------

@@ -147,7 +147,8 @@ class TrainConfig:
     schedule_peers: str = ""
     """With ``schedule_horizon="budget"``: a folder shared by runs that should train the same
     steps (variants compared under one budget); each publishes its plan there and ends at the
-    smallest plan of them all, the slowest run's (``patchalign.train.schedule_peers``). Empty: off."""
+    smallest plan of them all, the slowest run's, or at the step a finished run ended at
+    (``patchalign.train.schedule_peers``). Empty: off."""
     seed: int = 0
     precision: str = "fp32"
     """``fp32``, ``bf16`` (autocast on CPU and CUDA) or ``auto``: bf16 where the device multiplies

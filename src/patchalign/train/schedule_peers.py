@@ -6,7 +6,9 @@ says as much about the steps as about the variants. With ``TrainConfig.schedule_
 one folder for all of them, each run publishes its own plan there (one small JSON file per run,
 written atomically) and ends its schedule at the smallest plan published, its own included: the
 slowest variant's. A run publishes its own plan, not the shared one, so the group follows the
-slowest run's current plan up as well as down.
+slowest run's current plan up as well as down, until a run finishes: it then publishes the step
+it ended at, which binds the others (the faster variant ends at the slower one's plan of that
+moment, and the slower one, on a machine with a core freed, would otherwise plan past it).
 """
 
 from __future__ import annotations

@@ -486,9 +486,9 @@ class Trainer:
                     break
         if stopped_by == "max_steps" and self.schedule_end < cfg.max_steps:
             stopped_by = "planned_steps"
-        if stopped_by == "time_budget" and cfg.schedule_peers and self.is_main:
-            # The budget ran out before the plan: peers that plan after this (a variant trained
-            # next) end at the steps this run reached.
+        if stopped_by != "signal" and cfg.schedule_peers and self.is_main:
+            # A finished run's steps bind the group: a peer whose plan rises later (this run's
+            # core is free now) or that trains after this one ends at the same step.
             publish_plan(Path(cfg.schedule_peers), self.out_dir, self.step)
         if progress is not None:
             progress.close()
