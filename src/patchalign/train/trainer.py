@@ -519,7 +519,8 @@ class Trainer:
         if end != self.schedule_end and self.is_main:
             log.info("schedule planned to end at step %d (%.3f s/step, %.1f min of the budget left%s)", end,
                      seconds_per_step, (budget_s - self.train_seconds) / 60,
-                     f"; this run's own plan {own}, a slower peer's is smaller" if end < own else "")
+                     f"; this run's own plan {own}, a peer's (a slower or a finished run's) is smaller"
+                     if end < own else "")
         self.schedule_end = end
 
     def _is_best(self, values: dict[str, float]) -> bool:
