@@ -5,7 +5,8 @@ import torch
 
 from conftest import make_batch, tiny_config
 from patchalign.encoders.regions import window_groups
-from patchalign.fusion import SceneFusion, assign_patches_to_regions, patch_positions
+from patchalign.fusion import SceneFusion, assign_patches_to_regions, patch_positions, window_means
+from patchalign.policy.modeling import scene_geometry
 
 
 def test_assignment_is_the_truly_nearest_center():
@@ -70,6 +71,54 @@ def test_patch_positions_ignore_invalid_pixels():
     assert torch.isfinite(xyz).all() and torch.equal(xyz[0, 0], torch.zeros(3))
     expected = pcd[0, 0, :, 4:8, 8:16].reshape(3, -1).mean(-1)
     assert torch.allclose(xyz[0, 1], expected, atol=1e-6)
+
+
+def test_window_means_match_a_loop_over_windows():
+    """Two cameras, holes everywhere (some windows empty): every window's mean is the mean of
+    its valid pixels computed one window at a time, and an empty window is 0 and invalid."""
+    g = torch.Generator().manual_seed(3)
+    b, ncam, size, stride = 2, 2, 24, 8
+    pcd = torch.randn(b, ncam, 3, size, size, generator=g)
+    valid = torch.rand(b, ncam, size, size, generator=g) < 0.4
+    valid[0, 1, :8, 8:16] = False
+    xyz, ok = window_means(torch.where(valid.unsqueeze(2), pcd, float("nan")), valid, stride)
+    n = size // stride
+    for i in range(b):
+        for cam in range(ncam):
+            for row in range(n):
+                for col in range(n):
+                    token = cam * n * n + row * n + col
+                    window = (slice(row * stride, (row + 1) * stride), slice(col * stride, (col + 1) * stride))
+                    members = pcd[i, cam][:, window[0], window[1]][:, valid[i, cam][window]]
+                    assert bool(ok[i, token]) == (members.shape[1] > 0)
+                    want = members.mean(dim=1) if members.shape[1] else torch.zeros(3)
+                    assert torch.allclose(xyz[i, token], want, atol=1e-6), (i, cam, row, col)
+    assert not ok[0, n * n + 1] and torch.equal(xyz[0, n * n + 1], torch.zeros(3))
+
+
+def test_scene_geometry_normalises_each_pixel_and_marks_what_lies_outside():
+    """Each pixel's normalised xyz is (p - lo) / (hi - lo) * 2 - 1, bit for bit; NaN, inf and
+    points outside the box are invalid and zero; only variants with a point branch get the
+    points above region_min_z."""
+    bounds = tiny_config()
+    min_z = (bounds.workspace_lower[2] + bounds.workspace_upper[2]) / 2
+    cfg = tiny_config(fusion="patch_grid", region_min_z=min_z)
+    g = torch.Generator().manual_seed(5)
+    lo, hi = torch.tensor(cfg.workspace_lower), torch.tensor(cfg.workspace_upper)
+    pcd = lo.view(3, 1, 1) + (hi - lo).view(3, 1, 1) * (torch.rand(2, 1, 3, 16, 16, generator=g) * 1.4 - 0.2)
+    pcd[0, 0, :, 0, 0] = float("nan")
+    pcd[1, 0, 2, 3, 4] = float("inf")
+    norm, valid, above = scene_geometry(pcd, cfg)
+    for i in range(2):
+        for r in range(16):
+            for c in range(16):
+                point = pcd[i, 0, :, r, c]
+                expected = (point - lo) / (hi - lo) * 2 - 1
+                inside = bool(torch.isfinite(expected).all() and (expected.abs() <= 1).all())
+                assert bool(valid[i, 0, r, c]) == inside
+                assert torch.equal(norm[i, 0, :, r, c], expected if inside else torch.zeros(3))
+                assert bool(above[i, 0, r, c]) == (inside and float(point[2]) > min_z)
+    assert scene_geometry(pcd, tiny_config(fusion="baseline", region_min_z=min_z))[2] is None
 
 
 def test_invalid_points_cannot_leak_into_any_variant_output():

@@ -104,6 +104,20 @@ def test_resume_from_run_folder_is_bit_identical(store, reference, tmp_path):
     assert second.scheduler.state_dict() == reference["trainer"].scheduler.state_dict()
 
 
+def test_a_resumed_run_updates_with_this_versions_adam_kernel(store, tmp_path, monkeypatch):
+    # A checkpoint's optimiser groups name the kernel of the run that wrote them (an older run:
+    # foreach); the resumed run keeps its own choice, which changes no update beyond rounding.
+    import patchalign.train.trainer as trainer_module
+
+    monkeypatch.setattr(trainer_module, "optimizer_kernels", lambda device: {"fused": None, "foreach": True})
+    Trainer(tiny_config(store, "max_steps=2"), tmp_path).fit()
+    monkeypatch.undo()
+    resumed = Trainer(tiny_config(store, "max_steps=4"), tmp_path, resume=tmp_path)
+    assert all(g["fused"] is True and not g["foreach"] for g in resumed.optimizer.param_groups)
+    resumed.fit()
+    assert resumed.step == 4
+
+
 def test_the_time_budget_counts_the_training_before_a_resume(store, tmp_path):
     first = Trainer(tiny_config(store, "max_steps=2"), tmp_path)
     first.fit()
@@ -207,14 +221,14 @@ def test_the_first_ema_update_uses_the_effective_decay(store, tmp_path, warmup, 
         torch.testing.assert_close(value, expected, rtol=1e-5, atol=1e-6)
 
 
-def test_the_multi_tensor_adam_step_is_the_per_parameter_step(store, tmp_path):
-    # The trainer's Adam runs foreach (one kernel per term for all parameters); from the same
-    # (clipped) gradients and learning rates it must move the weights as torch's per-parameter
-    # loop does, over steps with warm-up and cosine.
+def test_the_fused_adam_step_is_the_per_parameter_step(store, tmp_path):
+    # The trainer's Adam runs fused on a CPU (one pass per parameter for all update terms); from
+    # the same (clipped) gradients and learning rates it must move the weights as torch's
+    # per-parameter loop does, over steps with warm-up and cosine.
     trainer = Trainer(tiny_config(store, "max_steps=3", "checkpoint_every=100"), tmp_path)
     params = list(trainer.policy.trainable_parameters())
     group = trainer.optimizer.param_groups[0]
-    assert group["foreach"] is True
+    assert group["fused"] is True and not group["foreach"]
     shadow = [p.detach().clone().requires_grad_(True) for p in params]
     reference = torch.optim.Adam(shadow, lr=group["lr"], betas=group["betas"], weight_decay=group["weight_decay"],
                                  foreach=False)

@@ -65,9 +65,10 @@ def patch_positions(
         has at least one valid pixel (``nearest``: when the centre pixel is valid). Invalid
         patches get xyz 0 (never NaN, so no NaN can reach attention).
     """
+    mean, patch_valid = window_means(pcd, valid, stride)
+    if mode == "masked_mean":
+        return mean, patch_valid
     members, mask = window_groups(pcd, valid, stride)
-    _, mean = window_offsets(members, mask)
-    patch_valid = mask.any(dim=-1)
     if mode == "nearest":
         centre = (stride // 2) * stride + stride // 2
         xyz = torch.where(mask[..., centre, None], members[..., centre, :], torch.zeros_like(mean))
@@ -86,6 +87,22 @@ def patch_positions(
         xyz = mean
     xyz = torch.where(patch_valid.unsqueeze(-1), xyz, torch.zeros_like(xyz))
     return xyz, patch_valid
+
+
+def window_means(pcd: torch.Tensor, valid: torch.Tensor, stride: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean of each window's valid pixels: ``(B, ncam, 3, H, W), (B, ncam, H, W)`` ->
+    ``xyz (B, ncam*h*w, 3)`` (0 for a window without one) and ``valid (B, ncam*h*w)``.
+
+    Sums the windows where the images lie (a view, no copy); gathering every window's members
+    first (:func:`window_groups`) costs a strided copy of the whole cloud per call.
+    """
+    b, ncam, _, height, width = pcd.shape
+    h, w = height // stride, width // stride
+    safe = torch.where(valid.unsqueeze(2), pcd, 0.0)
+    total = safe.reshape(b, ncam, 3, h, stride, w, stride).sum(dim=(4, 6))  # (B, ncam, 3, h, w)
+    count = valid.reshape(b, ncam, h, stride, w, stride).sum(dim=(3, 5))  # (B, ncam, h, w)
+    mean = total / count.clamp(min=1).unsqueeze(2).to(total.dtype)
+    return mean.permute(0, 1, 3, 4, 2).reshape(b, ncam * h * w, 3), (count > 0).reshape(b, ncam * h * w)
 
 
 def _front_mean(pcd: torch.Tensor, valid: torch.Tensor, members: torch.Tensor, mask: torch.Tensor,

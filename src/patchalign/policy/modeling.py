@@ -415,13 +415,16 @@ def scene_geometry(pcd: torch.Tensor, config: PolicyConfig, shift: torch.Tensor 
     Returns:
         ``pcd_norm (B, ncam, 3, H, W)`` normalised to the workspace box (0 where invalid),
         ``pixel_valid (B, ncam, H, W)`` and ``region_valid`` (the pixels the point branch may
-        use; ``None``: all valid ones).
+        use; ``None``: all valid ones, or a variant without a point branch).
     """
     pcd = pcd.float()
+    # Bounds shaped (3, 1, 1) broadcast over the channel dim of the images as they are laid out
+    # (permuting to channels-last and back made strided copies: several times slower).
     lo = torch.tensor(config.workspace_lower, dtype=pcd.dtype, device=pcd.device)
     hi = torch.tensor(config.workspace_upper, dtype=pcd.dtype, device=pcd.device)
-    pcd_norm = ((pcd.permute(0, 1, 3, 4, 2) - lo) / (hi - lo) * 2 - 1).permute(0, 1, 4, 2, 3)
-    pixel_valid = torch.isfinite(pcd_norm).all(dim=2) & (pcd_norm.abs() <= 1).all(dim=2)
+    pcd_norm = (pcd - lo.view(3, 1, 1)) / (hi - lo).view(3, 1, 1) * 2 - 1
+    # NaN and +-inf fail |x| <= 1 too, so this one test is the finiteness check as well.
+    pixel_valid = (pcd_norm.abs() <= 1).all(dim=2)
     empty = (~pixel_valid.flatten(1).any(dim=1)).nonzero().flatten()
     if len(empty):
         raise ValueError(
@@ -429,9 +432,10 @@ def scene_geometry(pcd: torch.Tensor, config: PolicyConfig, shift: torch.Tensor 
             f"workspace bounds {config.workspace_lower}..{config.workspace_upper})"
         )
     # Invalid pixels are zeroed after masking so no NaN can travel through arithmetic.
-    pcd_norm = torch.where(pixel_valid.unsqueeze(2), pcd_norm, torch.zeros_like(pcd_norm))
+    pcd_norm.masked_fill_(~pixel_valid.unsqueeze(2), 0.0)
     region_valid = None
-    if config.region_min_z is not None:
+    # The baseline has no point branch (regions or patch-grid windows) to read region_valid.
+    if config.region_min_z is not None and config.fusion != "baseline":
         # The support surface stays in the patches' positions but not in the point branch,
         # whose regions then cover objects and the robot; a sample with nothing above the
         # surface keeps all its points.

@@ -56,7 +56,10 @@ class FeatureCache:
     def lookup(self, episodes, frames) -> dict[str, torch.Tensor]:
         """Features of samples ``(episode, frame)``: ``{level: (B, ncam, C, h, w) float32}``."""
         rows = [self.offsets[int(e)] + int(f) for e, f in zip(episodes, frames)]
-        return {name: torch.from_numpy(np.asarray(arr[rows], dtype=np.float32)) for name, arr in self.arrays.items()}
+        # One slice per row, then one stack: numpy's fancy indexing of a memory-mapped array
+        # reads the same bytes several times slower (BENCHMARKS.md).
+        return {name: torch.from_numpy(np.stack([arr[r] for r in rows]).astype(np.float32, copy=False))
+                for name, arr in self.arrays.items()}
 
     # --- building -------------------------------------------------------------------------
     @staticmethod

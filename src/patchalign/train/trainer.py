@@ -142,6 +142,16 @@ def planned_schedule_end(step: int, seconds_per_step: float, budget_left_s: floa
     return max(step + 1, min(max_steps, step + fits))
 
 
+def optimizer_kernels(device: torch.device) -> dict[str, bool | None]:
+    """How Adam runs its update: the fused kernel (one pass over each parameter for all update
+    terms) where torch has one, else foreach (one multi-tensor kernel per term). torch's own
+    default on a CPU is the per-parameter Python loop, mostly dispatch overhead at ~150
+    tensors (BENCHMARKS.md); all three give the same update to float rounding."""
+    if device.type in ("cpu", "cuda"):
+        return {"fused": True, "foreach": None}
+    return {"fused": None, "foreach": True}
+
+
 def ema_decay_at(update: int, decay: float, warmup: bool) -> float:
     """EMA decay of the ``update``-th EMA update (1-based).
 
@@ -281,10 +291,8 @@ class Trainer:
                              **no_buffer_sync)
         params = self.policy.trainable_parameters()
         opt_cls = torch.optim.AdamW if cfg.optim.optimizer == "adamw" else torch.optim.Adam
-        # foreach: one multi-tensor kernel per update term instead of one per parameter (torch's
-        # default only on GPUs; on a CPU the per-parameter loop is mostly dispatch overhead).
         self.optimizer = opt_cls(params, lr=cfg.optim.lr, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay,
-                                 foreach=True)
+                                 **optimizer_kernels(self.device))
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.ema = None
         if cfg.optim.ema:
@@ -665,6 +673,8 @@ class Trainer:
             log.warning("resuming a %d-process run with %d processes: the sample order changes",
                         state.get("world_size", 1), self.world_size)
         self.optimizer.load_state_dict(state["optimizer"])
+        for group in self.optimizer.param_groups:  # the saved groups carry the kernels of their run
+            group.update(optimizer_kernels(self.device))
         self.scheduler.load_state_dict(state["scheduler"])
         if state.get("ema") is not None:
             self.ema = {k: v.to(self.device) for k, v in state["ema"].items()}
