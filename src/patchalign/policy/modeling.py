@@ -418,7 +418,7 @@ def scene_geometry(pcd: torch.Tensor, config: PolicyConfig, shift: torch.Tensor 
         use; ``None``: all valid ones, or a variant without a point branch).
     """
     pcd = pcd.float()
-    # Bounds shaped (3, 1, 1) broadcast over the channel dim of the images as they are laid out
+    # Bounds viewed as (3, 1, 1) broadcast over the channel dim of the images as they are laid out
     # (permuting to channels-last and back made strided copies: several times slower).
     lo = torch.tensor(config.workspace_lower, dtype=pcd.dtype, device=pcd.device)
     hi = torch.tensor(config.workspace_upper, dtype=pcd.dtype, device=pcd.device)
