@@ -26,7 +26,7 @@ import time
 import torch
 
 from patchalign.atomic import write_json_atomic
-from patchalign.fusion import patch_positions, region_cloud
+from patchalign.fusion import region_cloud
 from patchalign.policy.modeling import _sample_generators
 from patchalign.speed.timing import cpu_info, load_average
 from patchalign.train.config import apply_overrides, load_preset
@@ -68,11 +68,8 @@ def main() -> None:
         model.train()
         with torch.no_grad():
             geometry = timed("forward: scene geometry (no autograd)", lambda: policy.scene_geometry(batch))
-            cfg = policy.config
-            timed("forward: patch positions (no autograd)", lambda: patch_positions(
-                geometry[0], geometry[1], cfg.patch_stride, cfg.patch_xyz, front_margin=cfg.patch_front_margin,
-                metres_per_unit=(policy.workspace_upper - policy.workspace_lower) / 2))
-            if cfg.uses_regions and "region_keep" not in batch:
+            timed("forward: patch positions (no autograd)", lambda: policy.patch_positions(geometry[0], geometry[1]))
+            if policy.config.uses_regions and "region_keep" not in batch:
                 points, valid = region_cloud(geometry[0], geometry[1] if geometry[2] is None else geometry[2])
                 generators = _sample_generators(batch, points.device, key="sample_seeds")
                 timed("forward: subset + FPS + kNN (no autograd)",

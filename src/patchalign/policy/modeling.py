@@ -148,10 +148,7 @@ class PatchAlignPolicy(nn.Module):
         patch_features = patch_map.permute(0, 1, 3, 4, 2).flatten(1, 3)  # (B, ncam*h*w, C)
 
         pcd_norm, pixel_valid, region_valid = self.scene_geometry(batch)
-        patch_xyz, patch_valid = patch_positions(
-            pcd_norm, pixel_valid, self.config.patch_stride, self.config.patch_xyz,
-            front_margin=self.config.patch_front_margin,
-            metres_per_unit=(self.workspace_upper - self.workspace_lower) / 2)
+        patch_xyz, patch_valid = self.patch_positions(pcd_norm, pixel_valid)
         gripper_xyz = self.normalize_xyz(batch["gripper_history"][:, -1, :3].float())
         indices = None
         if "region_keep" in batch:
@@ -164,6 +161,13 @@ class PatchAlignPolicy(nn.Module):
     def scene_geometry(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """:func:`scene_geometry` of the batch's ``pcd``, moved by its ``scene_shift`` if any."""
         return scene_geometry(batch["pcd"], self.config, shift=batch.get("scene_shift"))
+
+    def patch_positions(self, pcd_norm: torch.Tensor, pixel_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`~patchalign.fusion.patch_positions` of :meth:`scene_geometry`'s output, as this
+        policy's config places them: ``(B, P, 3)`` normalised xyz and ``(B, P)`` validity."""
+        return patch_positions(pcd_norm, pixel_valid, self.config.patch_stride, self.config.patch_xyz,
+                               front_margin=self.config.patch_front_margin,
+                               metres_per_unit=(self.workspace_upper - self.workspace_lower) / 2)
 
     def encode(self, batch: dict[str, Any], generators: list[torch.Generator] | None = None) -> ExpertContext:
         """Everything the denoiser needs from one observation (computed once per call)."""
