@@ -58,7 +58,7 @@ NOT_OBJECT_BODIES = ("world", "tablelink", "RetainingWall")
 
 def parse_placement(spec: str) -> tuple[str, Any]:
     """``name=base:x,y,z[:lx,ly,lz[:fovy]]`` -> (name, CameraPlacement)."""
-    from patchalign.benchmarks.rendering import CameraPlacement
+    from patchalign.envs.rendering import CameraPlacement
 
     name, _, rest = spec.partition("=")
     parts = rest.split(":")
@@ -105,7 +105,7 @@ def pixel_geoms(env: Any, intrinsics: np.ndarray, pose: np.ndarray) -> np.ndarra
 def frame_metrics(obs: dict[str, np.ndarray], env: Any, near: float, near_gripper: float,
                   categories: np.ndarray) -> dict[str, dict[str, float]]:
     """Coverage of one single-camera frame rendered with no crop, per named crop."""
-    from patchalign.benchmarks.metaworld.tasks import TABLE_WORKSPACE, WORKSPACES, workspace_named
+    from patchalign.envs.metaworld.tasks import TABLE_WORKSPACE, WORKSPACES, workspace_named
 
     xyz = obs["pcd"][0].transpose(1, 2, 0)  # (H, W, 3), no crop: NaN only where nothing was hit
     height, width = xyz.shape[:2]
@@ -142,8 +142,8 @@ def frame_metrics(obs: dict[str, np.ndarray], env: Any, near: float, near_grippe
 
 def expert_length(task: str, seed: int, max_steps: int) -> int:
     """Steps the scripted expert takes to succeed (or ``max_steps``)."""
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
-    from patchalign.benchmarks.metaworld.tasks import expert_policy
+    from patchalign.envs.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.tasks import expert_policy
 
     expert = expert_policy(task)
     with MetaWorldEnv(task, seed=seed, render=False, max_steps=max_steps) as env:
@@ -158,8 +158,8 @@ def expert_length(task: str, seed: int, max_steps: int) -> int:
 def measure(task: str, camera: str, seed: int, length: int, image_size: int, near: float, near_gripper: float,
             save_png: Path | None) -> dict[str, dict[str, dict[str, float]]]:
     """Metrics at reset, the middle and the last step of one expert episode."""
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
-    from patchalign.benchmarks.metaworld.tasks import expert_policy
+    from patchalign.envs.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.tasks import expert_policy
 
     at = {0: "reset", length // 2: "mid", length: "end"}
     expert = expert_policy(task)
@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from patchalign.benchmarks.metaworld.tasks import CAMERA_PLACEMENTS, WORKSPACES, parse_task_list, workspace_named
+    from patchalign.envs.metaworld.tasks import CAMERA_PLACEMENTS, WORKSPACES, parse_task_list, workspace_named
     from patchalign.speed.timing import cpu_info
 
     # Extra placements are registered for this process only.

@@ -32,8 +32,8 @@ import numpy as np
 
 import patchalign.policy  # noqa: F401  (the policy stack before any EGL context: README, Meta-World)
 from patchalign.atomic import write_json_atomic
-from patchalign.benchmarks.metaworld.env import MetaWorldEnv
-from patchalign.benchmarks.metaworld.seeds import episode_seed
+from patchalign.envs.metaworld.env import MetaWorldEnv
+from patchalign.envs.metaworld.seeds import episode_seed
 
 
 def target_position(env: MetaWorldEnv) -> np.ndarray:
@@ -106,9 +106,9 @@ def patches(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def rollouts(args: argparse.Namespace) -> dict[str, Any]:
-    from patchalign.benchmarks.metaworld.evaluate import rollout_settings
-    from patchalign.benchmarks.metaworld.rollout import run_episode
-    from patchalign.benchmarks.predictors import CheckpointPredictor, preloaded
+    from patchalign.envs.metaworld.evaluate import rollout_settings
+    from patchalign.envs.metaworld.rollout import run_episode
+    from patchalign.envs.predictors import CheckpointPredictor, preloaded
     from patchalign.train.checkpoint import resolve_checkpoint, train_config_of
 
     checkpoint = resolve_checkpoint(args.checkpoint)

@@ -16,14 +16,14 @@ import numpy as np
 import pytest
 import torch
 
-from patchalign.benchmarks.calvin.format import (
+from patchalign.envs.calvin.format import (
     STANDARD_STATIC_CAMERA,
     CalvinStaticCamera,
     euler_xyz_to_quaternion,
     robot_obs_to_pose,
 )
-from patchalign.benchmarks.calvin import evaluate as calvin_eval
-from patchalign.benchmarks.calvin.evaluate import (
+from patchalign.envs.calvin import evaluate as calvin_eval
+from patchalign.envs.calvin.evaluate import (
     CalvinEvalConfig,
     CalvinNotInstalledError,
     InitialState,

@@ -15,8 +15,8 @@ import pytest
 import torch
 
 from patchalign.data import EpisodeStore
-from patchalign.benchmarks.conversion import UnsafePickleError
-from patchalign.benchmarks.calvin.format import (
+from patchalign.envs.conversion import UnsafePickleError
+from patchalign.envs.calvin.format import (
     PAPER_TASK_IDS,
     STANDARD_STATIC_CAMERA,
     CalvinStaticCamera,

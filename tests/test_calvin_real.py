@@ -22,8 +22,8 @@ pytestmark = pytest.mark.skipif(
     reason="needs calvin_env and calvin_models (docs/calvin.md)",
 )
 
-from patchalign.benchmarks.calvin.format import PAPER_TASKS  # noqa: E402
-from patchalign.benchmarks.calvin.evaluate import (  # noqa: E402
+from patchalign.envs.calvin.format import PAPER_TASKS  # noqa: E402
+from patchalign.envs.calvin.evaluate import (  # noqa: E402
     CalvinEvalConfig,
     InitialState,
     _reset,
@@ -115,7 +115,7 @@ def test_the_oracle_sees_nothing_when_the_robot_holds_still(env, paper_states):
 
 def test_cli_end_to_end_with_a_lazily_loaded_checkpoint(split, tmp_path):
     """`patchalign eval --benchmark calvin` in a fresh process: the checkpoint loads on the first
-    prediction, after PyBullet's EGL plugin (this order segfaulted before patchalign.benchmarks.gl_order)."""
+    prediction, after PyBullet's EGL plugin (this order segfaulted before patchalign.envs.gl_order)."""
     sys.path.insert(0, os.path.dirname(__file__))
     from conftest import tiny_config
 
@@ -146,7 +146,7 @@ def test_cli_chains_with_calvins_own_instructions(split, tmp_path):
     sys.path.insert(0, os.path.dirname(__file__))
     from conftest import tiny_config
 
-    from patchalign.benchmarks.calvin.evaluate import calvin_validation_instructions
+    from patchalign.envs.calvin.evaluate import calvin_validation_instructions
     from patchalign.policy.modeling import PatchAlignPolicy
 
     assert len(calvin_validation_instructions()) == 34

@@ -8,7 +8,7 @@ import torch
 
 from conftest import make_batch, tiny_config
 from patchalign.data.sampler import history_window
-from patchalign.benchmarks.runner import StepOutcome, run_closed_loop
+from patchalign.envs.runner import StepOutcome, run_closed_loop
 from patchalign.policy.closed_loop import ClosedLoop, Observation, observation_batch
 
 
@@ -160,7 +160,7 @@ def test_patchalign_policy_select_action_is_its_plan_executed_in_receding_horizo
 
 
 def test_a_checkpoint_evaluated_with_ddpm_runs_the_full_chain(tmp_path, one_torch_thread):
-    from patchalign.benchmarks.predictors import CheckpointPredictor
+    from patchalign.envs.predictors import CheckpointPredictor
     from patchalign.policy.modeling import PatchAlignPolicy
 
     PatchAlignPolicy(tiny_config(sampler="ddim", num_inference_steps=3)).save_pretrained(tmp_path / "p")

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from patchalign.benchmarks.metaworld.controller import GRIPPER_CLOSE, GRIPPER_OPEN, PositionController, gripper_command
+from patchalign.envs.metaworld.controller import GRIPPER_CLOSE, GRIPPER_OPEN, PositionController, gripper_command
 
 
 # ---------------------------------------------------------------- pure controller
@@ -40,7 +40,7 @@ def test_openness_maps_to_open_or_close():
 
 
 def test_linear_gripper_reproduces_a_commanded_effort():
-    from patchalign.benchmarks.metaworld.controller import controller_for_target, openness_from_gripper_command
+    from patchalign.envs.metaworld.controller import controller_for_target, openness_from_gripper_command
 
     linear = PositionController(gripper="linear")
     for command in (-1.0, -0.3, 0.0, 0.6, 1.0):
@@ -73,7 +73,7 @@ def mw():
 
 @pytest.mark.metaworld
 def test_controller_reaches_a_commanded_point_and_stays(mw):
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.env import MetaWorldEnv
 
     ctrl = PositionController()
     with MetaWorldEnv("reach-v3", seed=0, render=False) as env:
@@ -94,8 +94,8 @@ def _expert_targets(task: str, seed: int, extra_steps: int = 5, env=None) -> np.
     """(T, 8) next-frame poses of the expert's successful episode with this env seed."""
     import contextlib
 
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
-    from patchalign.benchmarks.metaworld.tasks import expert_policy
+    from patchalign.envs.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.tasks import expert_policy
 
     expert = expert_policy(task)
     targets, success_step = [], None
@@ -168,7 +168,7 @@ class ContractCheckingOracle:
     """The closed-loop ceiling (ExpertOracle) that also checks every batch against the contract."""
 
     def __init__(self, horizon: int, nhist: int, target: str) -> None:
-        from patchalign.benchmarks.metaworld.oracle import ExpertOracle
+        from patchalign.envs.metaworld.oracle import ExpertOracle
 
         self.oracle = ExpertOracle(horizon=horizon, target=target)
         self.checker = ReplayPredictor(None, horizon, 1, nhist)
@@ -195,11 +195,11 @@ def test_the_commanded_target_executes_closed_loop_and_the_measured_one_does_not
     expert; a perfect learner of the measured next poses does not (the hand lags its setpoint,
     so the controller steers the setpoint backwards). The rollout, the controller, the target
     rule and the collection's pose_target all have to agree for the first half to pass."""
-    from patchalign.benchmarks.metaworld.collect import expert_success_step
-    from patchalign.benchmarks.metaworld.controller import controller_for_target
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
-    from patchalign.benchmarks.metaworld.rollout import EnvConfig, run_episode
-    from patchalign.benchmarks.metaworld.tasks import expert_policy
+    from patchalign.envs.metaworld.collect import expert_success_step
+    from patchalign.envs.metaworld.controller import controller_for_target
+    from patchalign.envs.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.rollout import EnvConfig, run_episode
+    from patchalign.envs.metaworld.tasks import expert_policy
 
     seed, horizon, every, nhist, limit = 3, 12, 6, 3, 150
     with MetaWorldEnv(task, render=False) as env:
@@ -225,7 +225,7 @@ def test_the_commanded_target_executes_closed_loop_and_the_measured_one_does_not
 
 @pytest.mark.metaworld
 def test_the_oracle_refuses_to_predict_outside_a_rollout(mw):
-    from patchalign.benchmarks.metaworld.oracle import ExpertOracle
+    from patchalign.envs.metaworld.oracle import ExpertOracle
 
     with pytest.raises(RuntimeError, match="bind_episode"):
         ExpertOracle(horizon=4, target="commanded")({})
@@ -235,7 +235,7 @@ def test_the_oracle_refuses_to_predict_outside_a_rollout(mw):
 
 @pytest.mark.metaworld
 def test_doing_nothing_fails_and_counts_steps(mw):
-    from patchalign.benchmarks.metaworld.rollout import EnvConfig, run_episode
+    from patchalign.envs.metaworld.rollout import EnvConfig, run_episode
 
     result = run_episode(
         "pick-place-v3", HoldPredictor(horizon=4), seed=3, nhist=2, horizon=4, replan_every=3, max_steps=20,
@@ -247,7 +247,7 @@ def test_doing_nothing_fails_and_counts_steps(mw):
 
 @pytest.mark.metaworld
 def test_rollout_rejects_bad_predictions_and_settings(mw):
-    from patchalign.benchmarks.metaworld.rollout import EnvConfig, run_episode
+    from patchalign.envs.metaworld.rollout import EnvConfig, run_episode
 
     with pytest.raises(ValueError, match="replan_every"):
         run_episode("reach-v3", HoldPredictor(4), seed=0, nhist=2, horizon=4, replan_every=5)
@@ -260,9 +260,9 @@ def test_rollout_rejects_bad_predictions_and_settings(mw):
 
 @pytest.mark.metaworld
 def test_evaluate_task_uses_eval_seeds_and_counts_successes(mw, tmp_path):
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
-    from patchalign.benchmarks.metaworld.rollout import EnvConfig, evaluate_task
-    from patchalign.benchmarks.metaworld.seeds import episode_seed
+    from patchalign.envs.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.rollout import EnvConfig, evaluate_task
+    from patchalign.envs.metaworld.seeds import episode_seed
 
     horizon, every, nhist = 8, 8, 2
     expected_seeds = [episode_seed("eval", 4, i) for i in range(2)]
@@ -295,7 +295,7 @@ def test_evaluate_task_uses_eval_seeds_and_counts_successes(mw, tmp_path):
 @pytest.mark.metaworld
 @pytest.mark.slow  # starts two worker processes (each imports torch and metaworld)
 def test_parallel_evaluation_matches_sequential(mw):
-    from patchalign.benchmarks.metaworld.rollout import EnvConfig, evaluate_task
+    from patchalign.envs.metaworld.rollout import EnvConfig, evaluate_task
 
     kwargs = dict(episodes=3, seed=1, nhist=2, horizon=4, replan_every=4, max_steps=10, env_config=EnvConfig(image_size=32))
     sequential = evaluate_task(make_hold_predictor, "reach-v3", workers=1, **kwargs)
@@ -305,7 +305,7 @@ def test_parallel_evaluation_matches_sequential(mw):
 
 
 def test_seed_spaces_never_overlap():
-    from patchalign.benchmarks.metaworld.seeds import episode_seed, seed_origin
+    from patchalign.envs.metaworld.seeds import episode_seed, seed_origin
 
     collect = {episode_seed("collect", s, i) for s in range(4) for i in range(50)}
     evaluate = {episode_seed("eval", s, i) for s in range(4) for i in range(50)}

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from patchalign.benchmarks.rlbench.evaluate import (
+from patchalign.envs.rlbench.evaluate import (
     RLBenchEvalConfig,
     RLBenchNotInstalledError,
     evaluate_rlbench,

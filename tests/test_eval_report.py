@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from patchalign.benchmarks.report import aggregate, population_std, render_markdown, write_report
+from patchalign.envs.report import aggregate, population_std, render_markdown, write_report
 
 
 def results_two_tasks() -> dict:

@@ -1,4 +1,4 @@
-"""The import-order rule of patchalign.benchmarks.gl_order, checked for each benchmark in a fresh process.
+"""The import-order rule of patchalign.envs.gl_order, checked for each benchmark in a fresh process.
 
 Importing triton after a GL context exists segfaults (on these machines: MuJoCo's EGL context,
 PyBullet's EGL plugin). Each simulator's factory must therefore import the policy stack before
@@ -32,8 +32,8 @@ def assert_ok(proc: subprocess.CompletedProcess) -> None:
 def test_metaworld_env_then_a_lazy_checkpoint_load():
     assert_ok(run_fresh("""
         import sys
-        from patchalign.benchmarks.metaworld.env import MetaWorldEnv
-        from patchalign.benchmarks.gl_order import policy_stack_imported
+        from patchalign.envs.metaworld.env import MetaWorldEnv
+        from patchalign.envs.gl_order import policy_stack_imported
         assert "diffusers" not in sys.modules
         env = MetaWorldEnv("reach-v3", cameras=("corner2",), image_size=32)
         obs = env.reset(seed=0)  # renders: the GL context exists now
@@ -53,7 +53,7 @@ def test_calvin_factory_imports_the_policy_stack_before_the_env(tmp_path):
     (split / ".hydra" / "merged_config.yaml").write_text("env: {}\n")
     assert_ok(run_fresh(f"""
         import sys, types
-        from patchalign.benchmarks.gl_order import policy_stack_imported
+        from patchalign.envs.gl_order import policy_stack_imported
         seen = []
         hydra, utils = types.ModuleType("hydra"), types.ModuleType("hydra.utils")
         utils.instantiate = lambda cfg, **kw: seen.append((policy_stack_imported(), kw)) or "env"
@@ -62,7 +62,7 @@ def test_calvin_factory_imports_the_policy_stack_before_the_env(tmp_path):
         omegaconf.OmegaConf = types.SimpleNamespace(load=lambda path: types.SimpleNamespace(env={{}}))
         sys.modules.update({{"hydra": hydra, "hydra.utils": utils, "omegaconf": omegaconf,
                             "calvin_env": types.ModuleType("calvin_env")}})
-        from patchalign.benchmarks.calvin.evaluate import CalvinEvalConfig, make_calvin_env
+        from patchalign.envs.calvin.evaluate import CalvinEvalConfig, make_calvin_env
         assert "diffusers" not in sys.modules
         assert make_calvin_env(CalvinEvalConfig(dataset_dir={str(split)!r})) == "env"
         assert seen == [(True, {{"show_gui": False, "use_vr": False, "use_scene_info": True, "use_egl": True}})], seen
@@ -73,8 +73,8 @@ def test_calvin_factory_imports_the_policy_stack_before_the_env(tmp_path):
 def test_rlbench_factory_imports_the_policy_stack_before_the_env():
     assert_ok(run_fresh("""
         import sys
-        from patchalign.benchmarks.gl_order import policy_stack_imported
-        import patchalign.benchmarks.rlbench.evaluate as rlbench
+        from patchalign.envs.gl_order import policy_stack_imported
+        import patchalign.envs.rlbench.evaluate as rlbench
         seen = []
         rlbench._RLBenchEnvironment = lambda config: seen.append(policy_stack_imported()) or "env"
         assert "diffusers" not in sys.modules

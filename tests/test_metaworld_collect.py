@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from patchalign.benchmarks.metaworld.collect import CollectConfig, gripper_keyframes, parse_cameras
+from patchalign.envs.metaworld.collect import CollectConfig, gripper_keyframes, parse_cameras
 
 TASK = "pick-place-v3"
 
@@ -29,7 +29,7 @@ def collected(tmp_path_factory):
     """A collection interrupted after its first episode, then resumed."""
     pytest.importorskip("metaworld")
     from patchalign.data import EpisodeStore
-    from patchalign.benchmarks.metaworld.collect import collect
+    from patchalign.envs.metaworld.collect import collect
 
     out = tmp_path_factory.mktemp("mw") / "store"
 
@@ -65,7 +65,7 @@ def test_config_and_camera_parsing_reject_bad_values():
 @pytest.mark.metaworld
 def test_resumed_collection_has_each_seed_once(collected):
     from patchalign.data import EpisodeStore
-    from patchalign.benchmarks.metaworld.seeds import episode_seed
+    from patchalign.envs.metaworld.seeds import episode_seed
 
     out, reports = collected
     store = EpisodeStore.open(out)
@@ -75,7 +75,7 @@ def test_resumed_collection_has_each_seed_once(collected):
     (report,) = reports
     assert report.complete and report.demos == 2 and report.new == 1 and report.failures == 0
     # A third run finds everything done and renders nothing.
-    from patchalign.benchmarks.metaworld.collect import collect
+    from patchalign.envs.metaworld.collect import collect
 
     (again,) = collect(_config(), out, progress=False)
     assert again.new == 0 and again.frames_rendered == 0 and len(EpisodeStore.open(out)) == 2
@@ -84,7 +84,7 @@ def test_resumed_collection_has_each_seed_once(collected):
 @pytest.mark.metaworld
 def test_episode_content(collected):
     from patchalign.data import EpisodeStore
-    from patchalign.benchmarks.metaworld.tasks import DEFAULT_WORKSPACE, instruction_for
+    from patchalign.envs.metaworld.tasks import DEFAULT_WORKSPACE, instruction_for
 
     store = EpisodeStore.open(collected[0])
     for i in range(len(store)):
@@ -146,7 +146,7 @@ def test_cloud_holds_the_gripper_and_reprojects(collected):
 
 @pytest.mark.metaworld
 def test_expert_failures_are_reported_and_remembered(tmp_path):
-    from patchalign.benchmarks.metaworld.collect import FAILED_SEEDS_KEY, collect
+    from patchalign.envs.metaworld.collect import FAILED_SEEDS_KEY, collect
 
     pytest.importorskip("metaworld")
     config = _config(demos=1, max_attempts_per_demo=2, max_steps=8, cameras=("corner2",), image_size=32)
@@ -163,7 +163,7 @@ def test_expert_failures_are_reported_and_remembered(tmp_path):
 
 @pytest.mark.metaworld
 def test_store_with_other_settings_is_refused(collected):
-    from patchalign.benchmarks.metaworld.collect import open_collection_store
+    from patchalign.envs.metaworld.collect import open_collection_store
 
     with pytest.raises(ValueError, match="image_size"):
         open_collection_store(collected[0], _config(image_size=96))

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from patchalign.benchmarks.metaworld.tasks import (
+from patchalign.envs.metaworld.tasks import (
     INSTRUCTIONS,
     MEDIUM_TASKS,
     TASK_NAMES,
@@ -62,7 +62,7 @@ def test_expert_class_names_follow_the_pattern_with_the_one_exception():
 def test_package_imports_without_touching_metaworld():
     # The CLI module is imported by `patchalign --help`; it must not pull in the simulator.
     code = (
-        "import argparse, sys, patchalign.apps.collect as cli, patchalign.benchmarks.metaworld.tasks; "
+        "import argparse, sys, patchalign.apps.collect as cli, patchalign.envs.metaworld.tasks; "
         "cli.register(argparse.ArgumentParser().add_subparsers()); "
         "print('metaworld' in sys.modules, 'mujoco' in sys.modules)"
     )
@@ -71,7 +71,7 @@ def test_package_imports_without_touching_metaworld():
 
 
 def test_missing_metaworld_names_the_extra(monkeypatch):
-    from patchalign.benchmarks.metaworld._deps import import_metaworld
+    from patchalign.envs.metaworld._deps import import_metaworld
 
     monkeypatch.setitem(sys.modules, "metaworld", None)  # makes `import metaworld` fail
     with pytest.raises(ImportError, match=r"pip install 'patchalign\[metaworld\]'"):
@@ -79,7 +79,7 @@ def test_missing_metaworld_names_the_extra(monkeypatch):
 
 
 def test_ensure_gl_backend_picks_egl_headless(monkeypatch):
-    from patchalign.benchmarks import rendering
+    from patchalign.envs import rendering
 
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     monkeypatch.delenv("DISPLAY", raising=False)
@@ -92,7 +92,7 @@ def test_ensure_gl_backend_picks_egl_headless(monkeypatch):
 
 
 def test_rotate_camera_180_moves_pixels_to_the_opposite_corner():
-    from patchalign.benchmarks.rendering import rotate_camera_180
+    from patchalign.envs.rendering import rotate_camera_180
     from patchalign.geometry import project_to_pixels
 
     h, w = 48, 64
@@ -118,7 +118,7 @@ def mw():
 
 @pytest.fixture(scope="module")
 def env(mw):
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.env import MetaWorldEnv
 
     with MetaWorldEnv("pick-place-v3", seed=0, cameras=("corner2", "topview"), image_size=96) as e:
         yield e
@@ -134,7 +134,7 @@ def _layout(env, seed):
 def test_installed_tasks_and_experts_match_the_static_tables(mw):
     from metaworld.policies import ENV_POLICY_MAP
 
-    from patchalign.benchmarks.metaworld.tasks import available_tasks, expert_policy
+    from patchalign.envs.metaworld.tasks import available_tasks, expert_policy
 
     assert available_tasks() == sorted(TASK_NAMES)
     for task in TASK_NAMES:
@@ -160,7 +160,7 @@ def test_seeds_give_reproducible_and_distinct_layouts(env):
 
 @pytest.mark.metaworld
 def test_reset_without_seed_continues_a_reproducible_stream(mw):
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.env import MetaWorldEnv
 
     layouts = []
     for _ in range(2):
@@ -246,7 +246,7 @@ def test_cloud_reprojects_onto_its_pixels(env):
 
 @pytest.mark.metaworld
 def test_upside_down_cameras_are_turned_upright_consistently(mw):
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.env import MetaWorldEnv
     from patchalign.geometry import project_to_pixels
 
     kwargs = dict(seed=2, cameras=("corner2",), image_size=64)
@@ -266,7 +266,7 @@ def test_upside_down_cameras_are_turned_upright_consistently(mw):
 
 @pytest.mark.metaworld
 def test_closing_the_gripper_lowers_openness_and_step_contract(mw):
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.env import MetaWorldEnv
 
     with MetaWorldEnv("reach-v3", seed=0, render=False, max_steps=25) as e:
         obs = e.reset(seed=0)
@@ -285,7 +285,7 @@ def test_closing_the_gripper_lowers_openness_and_step_contract(mw):
 
 @pytest.mark.metaworld
 def test_bad_camera_and_fast_quality_settings(mw):
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.env import MetaWorldEnv
 
     with pytest.raises(ValueError, match="corner2"):
         MetaWorldEnv("reach-v3", cameras=("nope",))
@@ -299,7 +299,7 @@ def test_bad_camera_and_fast_quality_settings(mw):
 
 # ---------------------------------------------------------------- camera placements and crops
 def test_camera_placement_validation():
-    from patchalign.benchmarks.rendering import CameraPlacement
+    from patchalign.envs.rendering import CameraPlacement
 
     with pytest.raises(ValueError, match="position"):
         CameraPlacement(base="corner2", position=(0.0, 1.0))
@@ -316,7 +316,7 @@ def test_camera_placement_validation():
 
 
 def test_workspaces_keep_the_old_box_and_drop_the_table_plane():
-    from patchalign.benchmarks.metaworld.tasks import (
+    from patchalign.envs.metaworld.tasks import (
         ABOVE_TABLE_WORKSPACE,
         DEFAULT_WORKSPACE,
         TABLE_TOP_Z,
@@ -345,8 +345,8 @@ def test_workspaces_keep_the_old_box_and_drop_the_table_plane():
 @pytest.mark.parametrize("task", ["reach-v3", "pick-out-of-hole-v3"])
 def test_table_top_sits_at_the_table_top_height(mw, task):
     """The table plane of the cloud lies at the task's table top, and the above-table crop removes it."""
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
-    from patchalign.benchmarks.metaworld.tasks import TABLE_WORKSPACE, above_table_workspace, table_top_z
+    from patchalign.envs.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.tasks import TABLE_WORKSPACE, above_table_workspace, table_top_z
 
     with MetaWorldEnv(task, cameras=("corner2_dp3",), image_size=64, workspace=TABLE_WORKSPACE) as e:
         xyz = e.reset(seed=0)["pcd"][0].reshape(3, -1).T
@@ -366,7 +366,7 @@ def test_dp3_placement_is_the_moved_corner2_in_rendering_and_camera_model(mw):
     pose and field of view as corner4, so images, pinhole model and cloud must equal corner4's
     and differ from corner2's: a placement applied after the kinematics, or one that moved
     the render but not the extrinsics, fails here."""
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.env import MetaWorldEnv
 
     kwargs = dict(seed=1, image_size=64)
     obs = {}
@@ -392,10 +392,10 @@ def test_look_at_placement_sees_its_target_and_the_gripper(mw, monkeypatch):
     points around the tool-centre point."""
     import mujoco
 
-    from patchalign.benchmarks.metaworld import env as env_module
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
-    from patchalign.benchmarks.metaworld.tasks import TABLE_WORKSPACE
-    from patchalign.benchmarks.rendering import CameraPlacement
+    from patchalign.envs.metaworld import env as env_module
+    from patchalign.envs.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.tasks import TABLE_WORKSPACE
+    from patchalign.envs.rendering import CameraPlacement
     from patchalign.geometry import project_to_pixels
 
     size, target = 64, (0.0, 0.6, 0.15)
@@ -438,7 +438,7 @@ def test_look_at_placement_sees_its_target_and_the_gripper(mw, monkeypatch):
 
 @pytest.mark.metaworld
 def test_two_names_for_one_model_camera_are_refused(mw):
-    from patchalign.benchmarks.metaworld.env import MetaWorldEnv
+    from patchalign.envs.metaworld.env import MetaWorldEnv
 
     with pytest.raises(ValueError, match="same model camera"):
         MetaWorldEnv("reach-v3", cameras=("corner2", "corner2_dp3"), image_size=32)

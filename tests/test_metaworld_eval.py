@@ -67,9 +67,9 @@ def test_the_oracle_command_refuses_a_checkpoint_and_other_benchmarks():
 @pytest.mark.parametrize("benchmark, field", [("rlbench", "episodes_per_task"), ("calvin", "trials_per_task")])
 def test_eval_keeps_each_benchmarks_protocol_episode_count_unless_told(monkeypatch, tmp_path, benchmark, field):
     """``--episodes`` omitted: RLBench and CALVIN keep their configs' 25 (the paper's protocol)."""
-    import patchalign.benchmarks.calvin.evaluate as calvin
+    import patchalign.envs.calvin.evaluate as calvin
     import patchalign.apps.evaluate as cli
-    import patchalign.benchmarks.rlbench.evaluate as rlbench
+    import patchalign.envs.rlbench.evaluate as rlbench
 
     seen = []
 
@@ -86,7 +86,7 @@ def test_eval_keeps_each_benchmarks_protocol_episode_count_unless_told(monkeypat
         (out / "results.md").write_text(title)
         return {}
 
-    monkeypatch.setattr("patchalign.benchmarks.report.write_report", fake_report)
+    monkeypatch.setattr("patchalign.envs.report.write_report", fake_report)
     extra = []
     if benchmark == "calvin":  # the CLI checks the split and the instructions before evaluating
         (tmp_path / "split" / ".hydra").mkdir(parents=True)
@@ -99,8 +99,8 @@ def test_eval_keeps_each_benchmarks_protocol_episode_count_unless_told(monkeypat
 
 
 def test_the_views_an_evaluation_renders_are_the_trained_ones(tmp_path):
-    from patchalign.benchmarks.metaworld.defaults import DEFAULT_CAMERAS
-    from patchalign.benchmarks.metaworld.evaluate import trained_cameras
+    from patchalign.envs.metaworld.defaults import DEFAULT_CAMERAS
+    from patchalign.envs.metaworld.evaluate import trained_cameras
     from patchalign.data import make_synthetic_store
 
     assert trained_cameras({"data": {"cameras": ["corner", "topview"]}}) == ("corner", "topview")

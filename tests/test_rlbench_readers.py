@@ -19,12 +19,12 @@ import torch
 from PIL import Image
 
 from patchalign.data import EpisodeStore
-from patchalign.benchmarks.conversion import UnsafePickleError, restricted_loads
-from patchalign.benchmarks.keyframes import discover_keyframes, keyframe_observation_frames
-from patchalign.benchmarks.rlbench.format import PACKAGED_CAMERAS, RLBENCH_DEPTH_SCALE, poses_to_xyzw, rgb_from_signed
-from patchalign.benchmarks.rlbench.instructions import load_instructions
-from patchalign.benchmarks.rlbench.packaged import convert_rlbench_packaged, read_packaged_demo
-from patchalign.benchmarks.rlbench.raw import convert_rlbench_raw, decode_rlbench_depth, read_low_dim_obs, rlbench_camera_to_opencv
+from patchalign.envs.conversion import UnsafePickleError, restricted_loads
+from patchalign.envs.keyframes import discover_keyframes, keyframe_observation_frames
+from patchalign.envs.rlbench.format import PACKAGED_CAMERAS, RLBENCH_DEPTH_SCALE, poses_to_xyzw, rgb_from_signed
+from patchalign.envs.rlbench.instructions import load_instructions
+from patchalign.envs.rlbench.packaged import convert_rlbench_packaged, read_packaged_demo
+from patchalign.envs.rlbench.raw import convert_rlbench_raw, decode_rlbench_depth, read_low_dim_obs, rlbench_camera_to_opencv
 
 
 # ----------------------------------------------------------------- helpers

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from patchalign.atomic import write_json_atomic
-from patchalign.benchmarks.report import population_std
+from patchalign.envs.report import population_std
 from patchalign.precision import PRECISION_CHOICES
 from patchalign.train.run_metrics import TRIVIAL_LINES, validation_curves
 from patchalign.train.variant import train_variant
@@ -226,7 +226,7 @@ def run_ablation(args: argparse.Namespace) -> int:
     if args.benchmark == "metaworld":
         if not tasks:
             raise SystemExit("--tasks is required for Meta-World")
-        from patchalign.benchmarks.metaworld.collect import CollectConfig, collect
+        from patchalign.envs.metaworld.collect import CollectConfig, collect
 
         if not args.data:
             collect(CollectConfig(tasks=tuple(tasks), demos=args.demos, seed=0), store, progress=False)
@@ -257,7 +257,7 @@ def run_ablation(args: argparse.Namespace) -> int:
                 continue
             checkpoint = (run_dir / "checkpoints" / "last").resolve()
             if args.benchmark == "metaworld":
-                from patchalign.benchmarks.metaworld.evaluate import evaluate_metaworld
+                from patchalign.envs.metaworld.evaluate import evaluate_metaworld
 
                 result = evaluate_metaworld(checkpoint, tasks=tasks, episodes=args.episodes, seeds=[seed],
                                             replan_every=None, workers=args.workers, videos=0, video_dir=None,
@@ -265,7 +265,7 @@ def run_ablation(args: argparse.Namespace) -> int:
                                             sampler=None, num_inference_steps=None, progress=False)
             else:
                 result = evaluate_offline(checkpoint, seed=seed, success_cm=args.success_cm)
-            from patchalign.benchmarks.report import write_report
+            from patchalign.envs.report import write_report
 
             write_report(result, run_dir / "eval", title=f"{variant} seed {seed}")
             evals.setdefault(variant, {})[seed] = result

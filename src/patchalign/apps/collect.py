@@ -19,7 +19,7 @@ import logging
 from typing import Any
 
 from patchalign.atomic import write_text_atomic
-from patchalign.benchmarks.metaworld.defaults import ACTION_TARGETS, DEFAULT_ACTION_TARGET, DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
+from patchalign.envs.metaworld.defaults import ACTION_TARGETS, DEFAULT_ACTION_TARGET, DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
 
 logger = logging.getLogger(__name__)
 
@@ -71,7 +71,7 @@ def run_collect(args: argparse.Namespace) -> int:
     """Run the collection described by the parsed arguments; 0 when every task is complete."""
     import torch
 
-    from patchalign.benchmarks.metaworld.collect import CollectConfig, collect, parse_cameras
+    from patchalign.envs.metaworld.collect import CollectConfig, collect, parse_cameras
     # Per-frame tensors are tiny: extra intra-op threads only contend.
     torch.set_num_threads(1)
     config = CollectConfig(
@@ -100,7 +100,7 @@ def run_collect(args: argparse.Namespace) -> int:
 
 def _task_list(spec: str) -> list[str]:
     """argparse type of --tasks: a usage error (not a traceback) for unknown names."""
-    from patchalign.benchmarks.metaworld.tasks import parse_task_list
+    from patchalign.envs.metaworld.tasks import parse_task_list
 
     try:
         return parse_task_list(spec)

@@ -87,7 +87,7 @@ def _report(summary: Any) -> int:
 
 
 def _run_rlbench_packaged(args: argparse.Namespace) -> int:
-    from patchalign.benchmarks.rlbench.packaged import convert_rlbench_packaged
+    from patchalign.envs.rlbench.packaged import convert_rlbench_packaged
 
     return _report(
         convert_rlbench_packaged(
@@ -104,7 +104,7 @@ def _run_rlbench_packaged(args: argparse.Namespace) -> int:
 
 
 def _run_rlbench_raw(args: argparse.Namespace) -> int:
-    from patchalign.benchmarks.rlbench.raw import convert_rlbench_raw
+    from patchalign.envs.rlbench.raw import convert_rlbench_raw
 
     return _report(
         convert_rlbench_raw(
@@ -121,7 +121,7 @@ def _run_rlbench_raw(args: argparse.Namespace) -> int:
 
 
 def _run_calvin(args: argparse.Namespace) -> int:
-    from patchalign.benchmarks.calvin.format import PAPER_TASKS, convert_calvin
+    from patchalign.envs.calvin.format import PAPER_TASKS, convert_calvin
 
     return _report(
         convert_calvin(

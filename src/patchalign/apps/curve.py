@@ -54,8 +54,8 @@ def mean_success(results: dict[str, Any]) -> float:
 
 def run_curve(args: argparse.Namespace) -> int:
     from patchalign.train.run_metrics import validation_curves
-    from patchalign.benchmarks.metaworld.evaluate import evaluate_metaworld
-    from patchalign.benchmarks.report import write_report
+    from patchalign.envs.metaworld.evaluate import evaluate_metaworld
+    from patchalign.envs.report import write_report
 
     runs = [Path(r) for r in args.runs.split(",") if r]
     tasks = [t for t in args.tasks.split(",") if t]

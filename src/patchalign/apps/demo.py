@@ -55,7 +55,7 @@ def _ensure_rendering() -> None:
 
 def _evaluate(checkpoint: Path | None, tasks: list[str], episodes: int, seed: int, workers: int, videos: int,
               video_dir: Path | None) -> dict:
-    from patchalign.benchmarks.metaworld.evaluate import evaluate_metaworld
+    from patchalign.envs.metaworld.evaluate import evaluate_metaworld
 
     return evaluate_metaworld(
         checkpoint, tasks=tasks, episodes=episodes, seeds=[seed], replan_every=None, workers=workers,
@@ -104,7 +104,7 @@ def _variant_job(job: dict) -> dict:
     _ensure_rendering()
     import torch
 
-    from patchalign.benchmarks.report import write_report
+    from patchalign.envs.report import write_report
     from patchalign.train.variant import train_variant
 
     torch.set_num_threads(1)
@@ -148,7 +148,7 @@ def _build_feature_cache(preset, store: Path, overrides: list[str]) -> None:
 
 def run_demo(args: argparse.Namespace) -> int:
     _ensure_rendering()
-    from patchalign.benchmarks.metaworld.tasks import parse_task_list
+    from patchalign.envs.metaworld.tasks import parse_task_list
 
     tasks = list(parse_task_list(args.tasks))
     out = Path(args.out)
@@ -157,7 +157,7 @@ def run_demo(args: argparse.Namespace) -> int:
     budget = args.budget_minutes * 60
 
     store = out / "data"
-    from patchalign.benchmarks.metaworld.collect import CollectConfig, collect
+    from patchalign.envs.metaworld.collect import CollectConfig, collect
     from patchalign.train.config import load_preset
 
     # The demonstrations are what the preset trains on: its cameras, image size and target.
@@ -201,7 +201,7 @@ def run_demo(args: argparse.Namespace) -> int:
         print("interrupted while training; rerun the same command to resume")
         return 130
 
-    from patchalign.benchmarks.report import aggregate
+    from patchalign.envs.report import aggregate
 
     results = {o["fusion"]: o["results"] for o in outcomes}
     print(f"\nsuccess rate (%), Meta-World, {args.episodes} episodes per task ({EPISODE_STEPS}-step limit), "

@@ -20,8 +20,8 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from patchalign.benchmarks.metaworld.evaluate import METAWORLD_EPISODES, evaluate_metaworld
-from patchalign.benchmarks.predictors import CheckpointPredictor
+from patchalign.envs.metaworld.evaluate import METAWORLD_EPISODES, evaluate_metaworld
+from patchalign.envs.predictors import CheckpointPredictor
 from patchalign.precision import PRECISION_CHOICES
 from patchalign.train.checkpoint import policy_folder, train_config_of
 
@@ -44,13 +44,13 @@ def _oracle_train_config(args: argparse.Namespace) -> dict[str, Any]:
 
 def _calvin_instructions(args: argparse.Namespace, train_config: dict[str, Any]) -> dict[str, str]:
     """CALVIN's validation annotations, overridden by the training store's, overridden by --instructions."""
-    from patchalign.benchmarks.calvin.evaluate import calvin_validation_instructions, first_instructions, load_instructions
+    from patchalign.envs.calvin.evaluate import calvin_validation_instructions, first_instructions, load_instructions
 
     instructions = dict(calvin_validation_instructions() or {})
     store = train_config.get("data", {}).get("store")
     if store and Path(store).exists():
         from patchalign.data import EpisodeStore
-        from patchalign.benchmarks.calvin.format import instructions_of_store_tasks
+        from patchalign.envs.calvin.format import instructions_of_store_tasks
 
         instructions.update(first_instructions(instructions_of_store_tasks(EpisodeStore.open(store))))
     if args.instructions:
@@ -59,7 +59,7 @@ def _calvin_instructions(args: argparse.Namespace, train_config: dict[str, Any])
 
 
 def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path, tasks: list[str], seeds: list[int]) -> dict[str, Any]:
-    from patchalign.benchmarks.calvin.evaluate import (
+    from patchalign.envs.calvin.evaluate import (
         CalvinEvalConfig,
         evaluate_calvin,
         evaluate_calvin_chains,
@@ -97,7 +97,7 @@ def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path, tasks: list[str
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from patchalign.benchmarks.report import write_report
+    from patchalign.envs.report import write_report
 
     seeds = [int(s) for s in str(args.seeds).split(",") if s != ""]
     tasks = [t for t in (args.tasks or "").split(",") if t]
@@ -114,7 +114,7 @@ def run_eval(args: argparse.Namespace) -> int:
         folder = policy_folder(args.checkpoint, best=args.best)
         out = Path(args.out or (folder / f"eval_{args.benchmark}"))
     if args.benchmark == "metaworld":
-        from patchalign.benchmarks.metaworld.tasks import parse_task_list
+        from patchalign.envs.metaworld.tasks import parse_task_list
 
         if not tasks:
             raise SystemExit("--tasks is required for Meta-World (e.g. --tasks reach-v3,push-v3)")
@@ -128,7 +128,7 @@ def run_eval(args: argparse.Namespace) -> int:
             compile_policy=args.compile,
         )
     elif args.benchmark == "rlbench":
-        from patchalign.benchmarks.rlbench.evaluate import RLBenchEvalConfig, evaluate_rlbench
+        from patchalign.envs.rlbench.evaluate import RLBenchEvalConfig, evaluate_rlbench
 
         model = train_config_of(folder)["model"]
         # Each benchmark's config owns its protocol's episode count (25 for RLBench and CALVIN).

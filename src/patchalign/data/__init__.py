@@ -11,7 +11,7 @@
 * :func:`make_synthetic_store` — box-reaching scenes with exact geometry for
   tests and smoke runs (``synthetic.py``).
 
-Benchmark converters (``patchalign.benchmarks.rlbench.format``, ``...calvin.format``) turn external formats into
+Benchmark converters (``patchalign.envs.rlbench.format``, ``...calvin.format``) turn external formats into
 :class:`Episode` objects and are imported on their own.
 """
 

@@ -52,14 +52,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from patchalign.benchmarks.calvin.format import (
+from patchalign.envs.calvin.format import (
     CALVIN_TASKS,
     CalvinStaticCamera,
     quaternion_to_euler_xyz,
     resolve_tasks,
     robot_obs_to_pose,
 )
-from patchalign.benchmarks.runner import StepOutcome, run_closed_loop
+from patchalign.envs.runner import StepOutcome, run_closed_loop
 from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
 if TYPE_CHECKING:
@@ -400,7 +400,7 @@ def _close(env: Any) -> None:
 
 def _results(config: CalvinEvalConfig, checkpoint: str | None, seeds: Sequence[int], tasks: dict[str, Any],
              **meta: Any) -> dict[str, Any]:
-    """Both protocols' results in the report format (:func:`patchalign.benchmarks.report.write_report`)."""
+    """Both protocols' results in the report format (:func:`patchalign.envs.report.write_report`)."""
     return {
         "benchmark": "calvin",
         "checkpoint": checkpoint,
@@ -436,7 +436,7 @@ def evaluate_calvin(
         checkpoint: recorded in the results.
 
     Returns:
-        results in the format of :func:`patchalign.benchmarks.report.write_report`;
+        results in the format of :func:`patchalign.envs.report.write_report`;
         per task also ``setup_failures`` (per seed: trials lost before the
         task itself began) and ``steps``.
     """
@@ -735,10 +735,10 @@ def write_split_config(out_dir: str | os.PathLike, *, scene: str = "calvin_scene
 
 def make_calvin_env(config: CalvinEvalConfig) -> Any:
     """The PyBullet environment of ``config.dataset_dir``, rendering headless with EGL."""
-    from patchalign.benchmarks.gl_order import import_policy_stack
+    from patchalign.envs.gl_order import import_policy_stack
 
     path = validate_dataset_dir(config.dataset_dir)
-    import_policy_stack()  # before PyBullet's EGL plugin (see patchalign.benchmarks.gl_order)
+    import_policy_stack()  # before PyBullet's EGL plugin (see patchalign.envs.gl_order)
     try:
         import hydra
         from omegaconf import OmegaConf

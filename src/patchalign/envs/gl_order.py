@@ -4,8 +4,8 @@ Importing triton (diffusers -> torch._dynamo -> triton) in a process that alread
 EGL context segfaults inside libc, whichever simulator made the context: MuJoCo's renderer
 (Meta-World), PyBullet's EGL plugin (CALVIN) or CoppeliaSim (RLBench). A checkpoint loaded
 lazily, on the first prediction, is exactly that order. So every place that creates a GL
-context calls :func:`import_policy_stack` first — :class:`patchalign.benchmarks.rendering.RgbdRenderer`,
-:func:`patchalign.benchmarks.calvin.evaluate.make_calvin_env` and :func:`patchalign.benchmarks.rlbench.evaluate.make_rlbench_env`
+context calls :func:`import_policy_stack` first — :class:`patchalign.envs.rendering.RgbdRenderer`,
+:func:`patchalign.envs.calvin.evaluate.make_calvin_env` and :func:`patchalign.envs.rlbench.evaluate.make_rlbench_env`
 — and no command, worker or script has to remember the rule. ``tests/test_gl_order.py`` checks
 each benchmark's factory in a fresh process.
 """

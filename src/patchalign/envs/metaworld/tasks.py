@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from patchalign.benchmarks.rendering import CameraPlacement
+from patchalign.envs.rendering import CameraPlacement
 from patchalign.geometry import WorkspaceBounds
 
 # The 50 v3 tasks of metaworld 3.1.1, in alphabetical order. Used for
@@ -284,9 +284,9 @@ def expert_policy(task: str) -> Any:
     """A new instance of the task's scripted expert.
 
     Its ``get_action(obs)`` maps the 39-d Meta-World state observation to a
-    4-d action (see :class:`patchalign.benchmarks.metaworld.env.MetaWorldEnv`).
+    4-d action (see :class:`patchalign.envs.metaworld.env.MetaWorldEnv`).
     """
-    from patchalign.benchmarks.metaworld._deps import import_metaworld
+    from patchalign.envs.metaworld._deps import import_metaworld
 
     import_metaworld()
     import metaworld.policies as policies
@@ -300,7 +300,7 @@ def expert_policy(task: str) -> Any:
 
 def available_tasks() -> list[str]:
     """The v3 task names of the installed metaworld, sorted."""
-    from patchalign.benchmarks.metaworld._deps import import_metaworld
+    from patchalign.envs.metaworld._deps import import_metaworld
 
     metaworld = import_metaworld()
     return sorted(metaworld.env_dict.ALL_V3_ENVIRONMENTS)

@@ -22,9 +22,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from patchalign.data.sampler import TRAJECTORY_TARGETS, trajectory_target
-from patchalign.benchmarks.metaworld.collect import expert_action, pose_target
-from patchalign.benchmarks.metaworld.env import MetaWorldEnv
-from patchalign.benchmarks.metaworld.tasks import expert_policy
+from patchalign.envs.metaworld.collect import expert_action, pose_target
+from patchalign.envs.metaworld.env import MetaWorldEnv
+from patchalign.envs.metaworld.tasks import expert_policy
 
 # Largest proprio difference (m, or unit-less for quaternion and openness) between the shadow
 # and the evaluated env that still counts as the same state (float32 storage of proprio).

@@ -4,7 +4,7 @@ The policy consumes per-pixel world point clouds (method.md: the 3D scene
 tokens are lifted from RGB-D), so a MuJoCo benchmark must give, for each
 camera and frame, an RGB image, a metric depth image and a pinhole camera
 that back-projects that depth exactly. This module does that for any MuJoCo
-model; the Meta-World environment (:mod:`patchalign.benchmarks.metaworld.env`) is
+model; the Meta-World environment (:mod:`patchalign.envs.metaworld.env`) is
 its user.
 
 Choices, and why:
@@ -348,9 +348,9 @@ class RgbdRenderer:
     def __init__(self, model: Any, height: int, width: int, *, settings: RenderSettings) -> None:
         import mujoco
 
-        from patchalign.benchmarks.gl_order import import_policy_stack
+        from patchalign.envs.gl_order import import_policy_stack
 
-        import_policy_stack()  # before this process's first GL context (see patchalign.benchmarks.gl_order)
+        import_policy_stack()  # before this process's first GL context (see patchalign.envs.gl_order)
 
         if height < 1 or width < 1:
             raise ValueError(f"image size must be positive, got height={height}, width={width}")

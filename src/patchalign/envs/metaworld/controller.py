@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from patchalign.benchmarks.metaworld.env import ACTION_SCALE
+from patchalign.envs.metaworld.env import ACTION_SCALE
 
 # Meta-World's gripper commands (4th action component).
 GRIPPER_CLOSE = 1.0

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from patchalign.benchmarks.runner import StepOutcome, run_closed_loop
+from patchalign.envs.runner import StepOutcome, run_closed_loop
 from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
 logger = logging.getLogger(__name__)
@@ -127,7 +127,7 @@ class RLBenchEvalConfig:
 # ------------------------------------------------------------------- batches
 def _rlbench_pose(obs: Any) -> np.ndarray:
     """RLBench's gripper state -> our (8,) pose (RLBench's quaternion is already xyzw)."""
-    from patchalign.benchmarks.rlbench.format import poses_to_xyzw
+    from patchalign.envs.rlbench.format import poses_to_xyzw
 
     pose = np.concatenate([np.asarray(obs.gripper_pose, dtype=np.float64).reshape(7), [float(obs.gripper_open)]])
     return poses_to_xyzw(pose[None], order="xyzw", name="RLBench observation gripper_pose")[0]
@@ -173,7 +173,7 @@ class EpisodeOutcome:
 
 def run_episode(task_env: Any, predictor: Predictor, config: RLBenchEvalConfig, task: str, rng: random.Random, recoverable: tuple[type[BaseException], ...]) -> EpisodeOutcome:
     """One test episode: reset, then predict and execute keyposes until success or a limit
-    (the shared loop of :mod:`patchalign.benchmarks.runner`, one keypose per step)."""
+    (the shared loop of :mod:`patchalign.envs.runner`, one keypose per step)."""
     descriptions, obs = task_env.reset()
     descriptions = [d for d in descriptions if isinstance(d, str) and d.strip()]
     if not descriptions:
@@ -229,7 +229,7 @@ def evaluate_rlbench(
         checkpoint: recorded in the results.
 
     Returns:
-        results in the format of :func:`patchalign.benchmarks.report.write_report`,
+        results in the format of :func:`patchalign.envs.report.write_report`,
         with per-task ``episodes`` and failure counts per reason.
     """
     config = config or RLBenchEvalConfig()
@@ -319,7 +319,7 @@ class _RLBenchEnvironment:
 
 def make_rlbench_env(config: RLBenchEvalConfig) -> Any:
     """Launch RLBench for ``config`` (raises :class:`RLBenchNotInstalledError` with install steps)."""
-    from patchalign.benchmarks.gl_order import import_policy_stack
+    from patchalign.envs.gl_order import import_policy_stack
 
-    import_policy_stack()  # before CoppeliaSim's GL context (see patchalign.benchmarks.gl_order)
+    import_policy_stack()  # before CoppeliaSim's GL context (see patchalign.envs.gl_order)
     return _RLBenchEnvironment(config)

@@ -9,7 +9,7 @@
   delta actions.
 - :mod:`.collect`: scripted-expert demonstrations into an ``EpisodeStore``.
 - :mod:`.rollout`: receding-horizon episodes of a predictor (the shared loop of
-  :mod:`patchalign.benchmarks.runner`), in parallel workers.
+  :mod:`patchalign.envs.runner`), in parallel workers.
 - :mod:`.evaluate`: a checkpoint or the ceiling on a task list, in the report format.
 - :mod:`.oracle`: the closed-loop ceiling, a perfect learner of the training target.
 - :mod:`.defaults`: the view, image size and target, each defaulted once.

@@ -5,7 +5,7 @@
   RLBench demos (``low_dim_obs.pkl`` + PNGs, depth decoding, cameras); :mod:`.instructions`:
   their instruction files. Each converts into an episode store of keyframe episodes.
 - :mod:`.evaluate`: 25 test episodes per task, up to 20 keyposes reached by RLBench's motion
-  planner, through the shared loop of :mod:`patchalign.benchmarks.runner`.
+  planner, through the shared loop of :mod:`patchalign.envs.runner`.
 
 ``rlbench`` itself (and PyRep, CoppeliaSim) is imported only inside the evaluation's env factory.
 """

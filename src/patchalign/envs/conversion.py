@@ -2,10 +2,10 @@
 
 Each benchmark's own format becomes :class:`~patchalign.data.Episode` objects in an
 :class:`~patchalign.data.EpisodeStore` (``docs/contracts.md``); nothing downstream knows which
-benchmark a sample came from. The converters: :mod:`patchalign.benchmarks.rlbench.format`
+benchmark a sample came from. The converters: :mod:`patchalign.envs.rlbench.format`
 (3D Diffuser Actor's packaged ``.dat`` demos and raw RLBench demos -> keyframe episodes) and
-:mod:`patchalign.benchmarks.calvin.format` (CALVIN's per-frame ``.npz`` + language segments ->
-one dense episode per segment); the keyframe rule is :mod:`patchalign.benchmarks.keyframes`;
+:mod:`patchalign.envs.calvin.format` (CALVIN's per-frame ``.npz`` + language segments ->
+one dense episode per segment); the keyframe rule is :mod:`patchalign.envs.keyframes`;
 the command is ``patchalign convert`` (:mod:`patchalign.apps.convert`).
 
 The benchmarks ship pickles (RLBench's ``Demo`` objects, 3DDA's tensors, CALVIN's annotation

@@ -4,7 +4,7 @@
   (pybullet's projection), and the converter into an episode store (one dense episode per
   language segment).
 - :mod:`.evaluate`: the paper's per-task trials and CALVIN's five-subtask chains, with CALVIN's
-  own sequences and task oracle, through the shared loop of :mod:`patchalign.benchmarks.runner`.
+  own sequences and task oracle, through the shared loop of :mod:`patchalign.envs.runner`.
 
 ``calvin_env`` is imported only inside the evaluation's env factory (docs/calvin.md).
 """

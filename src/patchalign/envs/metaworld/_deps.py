@@ -9,11 +9,11 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from patchalign.benchmarks.rendering import ensure_gl_backend
+from patchalign.envs.rendering import ensure_gl_backend
 
 INSTALL_HINT = "pip install 'patchalign[metaworld]'"
 
-# At import, so that a `import mujoco` written after `import patchalign.benchmarks.metaworld.env`
+# At import, so that a `import mujoco` written after `import patchalign.envs.metaworld.env`
 # (the natural order in a script) still gets a headless backend.
 ensure_gl_backend()
 

@@ -40,10 +40,10 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from patchalign.benchmarks.metaworld.defaults import DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
-from patchalign.benchmarks.metaworld._deps import import_metaworld
-from patchalign.benchmarks.metaworld.tasks import CAMERA_PLACEMENTS, DEFAULT_WORKSPACE, instruction_for, validate_task
-from patchalign.benchmarks.rendering import (
+from patchalign.envs.metaworld.defaults import DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
+from patchalign.envs.metaworld._deps import import_metaworld
+from patchalign.envs.metaworld.tasks import CAMERA_PLACEMENTS, DEFAULT_WORKSPACE, instruction_for, validate_task
+from patchalign.envs.rendering import (
     RenderSettings,
     RgbdRenderer,
     apply_camera_placement,

@@ -9,7 +9,7 @@ poses (xyz, quaternion xyzw, openness) as a tensor or an array.
 
 Execution (method.md §5, trajectory mode: "predict L future poses ...
 executed step by step", here in receding horizon) is the shared loop of
-:mod:`patchalign.benchmarks.runner` with a :class:`~patchalign.policy.closed_loop.ClosedLoop`:
+:mod:`patchalign.envs.runner` with a :class:`~patchalign.policy.closed_loop.ClosedLoop`:
 every ``replan_every`` env steps the predictor is asked for a plan of ``horizon``
 poses, and the :class:`~.controller.PositionController` tracks the plan's
 positions one by one, ``steps_per_waypoint`` env steps each. Only the frames the
@@ -33,12 +33,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from patchalign.benchmarks.metaworld.controller import PositionController
-from patchalign.benchmarks.metaworld.defaults import DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
-from patchalign.benchmarks.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
-from patchalign.benchmarks.metaworld.seeds import episode_seed
-from patchalign.benchmarks.metaworld.tasks import validate_task
-from patchalign.benchmarks.runner import StepOutcome, run_closed_loop
+from patchalign.envs.metaworld.controller import PositionController
+from patchalign.envs.metaworld.defaults import DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
+from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
+from patchalign.envs.metaworld.seeds import episode_seed
+from patchalign.envs.metaworld.tasks import validate_task
+from patchalign.envs.runner import StepOutcome, run_closed_loop
 from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
 logger = logging.getLogger(__name__)
@@ -347,7 +347,7 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(factory: Callable[[], Predictor], job: _EpisodeJob, torch_threads: int | None) -> None:
-    from patchalign.benchmarks.rendering import ensure_gl_backend
+    from patchalign.envs.rendering import ensure_gl_backend
 
     ensure_gl_backend()
     if torch_threads is not None:
@@ -388,7 +388,7 @@ def _evaluate_in_workers(
 
 
 def _save_videos(results: list[dict[str, Any]], task: str, video_dir: str | os.PathLike | None, fmt: str) -> list[str]:
-    from patchalign.benchmarks.video import save_video
+    from patchalign.envs.video import save_video
 
     assert video_dir is not None
     paths = []

@@ -13,9 +13,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from patchalign.benchmarks.conversion import ConversionSummary, open_output_store, restricted_loads
-from patchalign.benchmarks.rlbench.format import RLBENCH_QUATERNION_ORDER, poses_to_xyzw, rgb_from_signed, select_tasks, to_numpy
-from patchalign.benchmarks.rlbench.instructions import InstructionResolver, InstructionTable, load_instructions, split_task_variation
+from patchalign.envs.conversion import ConversionSummary, open_output_store, restricted_loads
+from patchalign.envs.rlbench.format import RLBENCH_QUATERNION_ORDER, poses_to_xyzw, rgb_from_signed, select_tasks, to_numpy
+from patchalign.envs.rlbench.instructions import InstructionResolver, InstructionTable, load_instructions, split_task_variation
 
 if TYPE_CHECKING:
     from patchalign.data import Episode, EpisodeStore

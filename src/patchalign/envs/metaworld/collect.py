@@ -44,11 +44,11 @@ from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
 
-from patchalign.benchmarks.metaworld.controller import openness_from_gripper_command
-from patchalign.benchmarks.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
-from patchalign.benchmarks.metaworld.seeds import EPISODES_PER_SPACE, episode_seed
-from patchalign.benchmarks.metaworld.defaults import ACTION_TARGETS, DEFAULT_ACTION_TARGET, DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
-from patchalign.benchmarks.metaworld.tasks import DEFAULT_WORKSPACE, expert_policy, validate_task
+from patchalign.envs.metaworld.controller import openness_from_gripper_command
+from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
+from patchalign.envs.metaworld.seeds import EPISODES_PER_SPACE, episode_seed
+from patchalign.envs.metaworld.defaults import ACTION_TARGETS, DEFAULT_ACTION_TARGET, DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
+from patchalign.envs.metaworld.tasks import DEFAULT_WORKSPACE, expert_policy, validate_task
 
 logger = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Meta-World evaluation of a checkpoint or of the closed-loop ceiling, in the report format.
 
-The rollout itself is :mod:`patchalign.benchmarks.metaworld.rollout` (the shared loop of
-:mod:`patchalign.benchmarks.runner`); this module chooses the predictor, the controller and the
+The rollout itself is :mod:`patchalign.envs.metaworld.rollout` (the shared loop of
+:mod:`patchalign.envs.runner`); this module chooses the predictor, the controller and the
 views from the checkpoint's training configuration and gathers the per-task results.
 """
 
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from patchalign.benchmarks.predictors import CheckpointPredictor, preloaded
+from patchalign.envs.predictors import CheckpointPredictor, preloaded
 from patchalign.train.checkpoint import train_config_of
 
 log = logging.getLogger(__name__)
@@ -32,7 +32,7 @@ def trained_cameras(train_config: dict[str, Any]) -> tuple[str, ...]:
         ValueError: ``data.cameras`` is None and the store is not on this machine (evaluating
             with a guessed view would be a silent wrong answer).
     """
-    from patchalign.benchmarks.metaworld.defaults import DEFAULT_CAMERAS
+    from patchalign.envs.metaworld.defaults import DEFAULT_CAMERAS
 
     data = train_config.get("data", {})
     if data.get("cameras"):
@@ -61,11 +61,11 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
     """Success of a checkpoint on Meta-World tasks; results in the report format.
 
     With ``checkpoint=None`` and ``oracle_config`` (a train config dict, e.g. a preset's), the
-    closed-loop ceiling is evaluated instead: :class:`~patchalign.benchmarks.metaworld.oracle.ExpertOracle`
+    closed-loop ceiling is evaluated instead: :class:`~patchalign.envs.metaworld.oracle.ExpertOracle`
     returning that config's training target, through the same rollout and report.
     """
-    from patchalign.benchmarks.metaworld.rollout import evaluate_task
-    from patchalign.benchmarks.metaworld.tasks import validate_task
+    from patchalign.envs.metaworld.rollout import evaluate_task
+    from patchalign.envs.metaworld.tasks import validate_task
 
     for task in tasks:
         validate_task(task)
@@ -97,7 +97,7 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
                     str(checkpoint), device=device, precision=precision, sampler=sampler,
                     num_inference_steps=num_inference_steps, seed=seed, compile_policy=compile_policy))
             else:
-                from patchalign.benchmarks.metaworld.oracle import ExpertOracle
+                from patchalign.envs.metaworld.oracle import ExpertOracle
 
                 factory = functools.partial(ExpertOracle, horizon=horizon, target=target)
             out = evaluate_task(
@@ -135,8 +135,8 @@ def rollout_settings(cfg: dict[str, Any], *, replan_every: int | None = None, ta
                      ) -> RolloutSettings:
     """The evaluation's views, history, horizon, replanning period and controller for a train
     config dict (``target``: the trajectory target rule, default the config's own)."""
-    from patchalign.benchmarks.metaworld.controller import controller_for_target
-    from patchalign.benchmarks.metaworld.rollout import EnvConfig
+    from patchalign.envs.metaworld.controller import controller_for_target
+    from patchalign.envs.metaworld.rollout import EnvConfig
 
     model = cfg["model"]
     horizon = int(model["horizon"])
@@ -149,9 +149,9 @@ def rollout_settings(cfg: dict[str, Any], *, replan_every: int | None = None, ta
 
 
 def _expert_successes(task: str, seeds: list[int], max_steps: int | None) -> int:
-    from patchalign.benchmarks.metaworld.collect import expert_success_step
-    from patchalign.benchmarks.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
-    from patchalign.benchmarks.metaworld.tasks import expert_policy
+    from patchalign.envs.metaworld.collect import expert_success_step
+    from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
+    from patchalign.envs.metaworld.tasks import expert_policy
 
     expert = expert_policy(task)
     with MetaWorldEnv(task, render=False, max_steps=max_steps or MAX_EPISODE_STEPS) as env:

@@ -1,4 +1,4 @@
-"""The benchmarks: one folder each, and what they share.
+"""The simulated benchmarks (environments, experts, rollouts, readers): one folder each, and what they share.
 
 * :mod:`.metaworld` - the MuJoCo environment and its views, the scripted experts and
   demonstration collection, the closed-loop ceiling (oracle), the rollout and its evaluation.

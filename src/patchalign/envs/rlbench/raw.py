@@ -14,9 +14,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from patchalign.benchmarks.conversion import ConversionSummary, open_output_store, restricted_loads
-from patchalign.benchmarks.rlbench.format import RLBENCH_DEPTH_SCALE, RLBENCH_QUATERNION_ORDER, poses_to_xyzw, select_tasks
-from patchalign.benchmarks.rlbench.instructions import (
+from patchalign.envs.conversion import ConversionSummary, open_output_store, restricted_loads
+from patchalign.envs.rlbench.format import RLBENCH_DEPTH_SCALE, RLBENCH_QUATERNION_ORDER, poses_to_xyzw, select_tasks
+from patchalign.envs.rlbench.instructions import (
     InstructionResolver,
     InstructionTable,
     load_instructions,
@@ -24,7 +24,7 @@ from patchalign.benchmarks.rlbench.instructions import (
     task_of_episode,
     variation_of_episode,
 )
-from patchalign.benchmarks.keyframes import (
+from patchalign.envs.keyframes import (
     DEFAULT_REST_COOLDOWN,
     DEFAULT_VELOCITY_ATOL,
     discover_keyframes,

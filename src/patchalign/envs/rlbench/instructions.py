@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from patchalign.benchmarks.conversion import ConversionSummary, restricted_loads, save_npy_atomic
-from patchalign.benchmarks.rlbench.format import INSTRUCTION_FEATURES_DIR, to_numpy
+from patchalign.envs.conversion import ConversionSummary, restricted_loads, save_npy_atomic
+from patchalign.envs.rlbench.format import INSTRUCTION_FEATURES_DIR, to_numpy
 
 
 logger = logging.getLogger(__name__)

@@ -64,7 +64,7 @@ class CheckpointPredictor:
 def preloaded(predictor: "CheckpointPredictor") -> "CheckpointPredictor":
     """A picklable factory: ``functools.partial(preloaded, predictor)()`` is the predictor, with its
     policy already loaded (each rollout worker loads its own copy once, before its episodes).
-    The GL import order is the env factories' job (:mod:`patchalign.benchmarks.gl_order`).
+    The GL import order is the env factories' job (:mod:`patchalign.envs.gl_order`).
     """
     predictor.policy  # noqa: B018 - loads the checkpoint (and its imports) now
     return predictor

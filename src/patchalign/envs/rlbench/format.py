@@ -21,7 +21,7 @@ Two sources are read (layouts in ``shared/spec/formats.md``):
 
 2. **Raw RLBench demos** (``episodeN/low_dim_obs.pkl``, ``{cam}_rgb/{i}.png``,
    ``{cam}_depth/{i}.png``, ``variation_descriptions.pkl``), cut into
-   keyframes with :func:`~patchalign.benchmarks.keyframes.discover_keyframes`.
+   keyframes with :func:`~patchalign.envs.keyframes.discover_keyframes`.
 
 Both produce the same :class:`~patchalign.data.Episode`: T = K frames, frame
 t observes the scene at the t-th observation frame (frame 0, then every

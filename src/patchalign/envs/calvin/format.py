@@ -59,8 +59,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from patchalign.benchmarks.conversion import ConversionSummary, open_output_store, restricted_loads
-from patchalign.benchmarks.keyframes import discover_keyframes
+from patchalign.envs.conversion import ConversionSummary, open_output_store, restricted_loads
+from patchalign.envs.keyframes import discover_keyframes
 
 if TYPE_CHECKING:
     from patchalign.data import Episode, EpisodeStore
