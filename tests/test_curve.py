@@ -39,3 +39,40 @@ def test_curve_figure_draws_runs_ceiling_and_trivial_references(tmp_path):
     plot_curve(curve, tmp_path / "curve.png")
     assert (tmp_path / "curve.png").stat().st_size > 1000
     json.dumps(curve)
+
+
+def test_first_reaching_takes_the_first_step_at_or_above_each_level():
+    from patchalign.apps.curve import first_reaching, format_levels
+
+    points = [  # out of order on purpose; 50 % is reached at 1500, lost at 2000, reached again
+        {"step": 2000, "success": 0.42, "train_seconds": 1200.0, "position_error_cm": 2.0},
+        {"step": 500, "success": 0.10, "train_seconds": 300.0, "position_error_cm": 4.0},
+        {"step": 1500, "success": 0.50, "train_seconds": 900.0, "position_error_cm": 2.5},
+        {"step": 1000, "success": 0.3, "train_seconds": None, "position_error_cm": None},
+    ]
+    reached = first_reaching(points, [30, 40, 50, 60])
+    assert reached["30"]["step"] == 1000 and reached["30"]["train_minutes"] is None
+    assert reached["40"] == {"step": 1500, "success": 0.5, "position_error_cm": 2.5, "train_minutes": 15.0}
+    assert reached["50"]["step"] == 1500
+    assert reached["60"] is None
+    line = format_levels("patchalign (seed 0)", reached)
+    assert line == ("patchalign (seed 0): 30 % at step 1000 (training time unknown), 40 % at step 1500 (15.0 min), "
+                    "50 % at step 1500 (15.0 min), 60 % not reached")
+    with pytest.raises(ValueError, match="percentages"):
+        first_reaching(points, [50, 150])
+
+
+def test_checkpoint_train_seconds_reads_the_trainer_clock(tmp_path):
+    import torch
+
+    from patchalign.apps.curve import checkpoint_train_seconds, value_at_step
+
+    folder = tmp_path / "00000500"
+    folder.mkdir()
+    torch.save({"step": 500, "train_seconds": 123.5}, folder / STATE_NAME)
+    assert checkpoint_train_seconds(folder) == 123.5
+    torch.save({"step": 500}, folder / STATE_NAME)  # a checkpoint from before the clock was kept
+    assert checkpoint_train_seconds(folder) is None
+    assert value_at_step(([250, 500], [3.0, 2.0]), 500) == 2.0
+    assert value_at_step(([250, 500], [3.0, 2.0]), 750) is None
+    assert value_at_step(None, 500) is None

@@ -2,7 +2,7 @@
 
     patchalign curve --runs runs/patchalign_s0,runs/baseline_s0 --tasks reach-v3,drawer-close-v3 \\
         --episodes 10 --seeds 0 --steps 500,1000,2000 --max-steps 200 --out runs/curve \\
-        [--ceiling runs/ceiling/results.json]
+        [--ceiling runs/ceiling/results.json] [--levels 30,40,50]
 
 Every listed step checkpoint (``RUN/checkpoints/<step>``) of every run is evaluated on Meta-World with the same episodes; each evaluation is a normal report
 (``OUT/<run>/<step>/results.json``) and is reused when the command is run again, so an
@@ -10,6 +10,12 @@ interrupted curve resumes. ``OUT/curve.json`` holds, per run, the mean success o
 seeds at each step and the run's validation curve with the trivial predictors' errors on the
 same samples; ``OUT/curve.png`` draws both, with the closed-loop ceiling (``--ceiling``, a
 ``patchalign eval --oracle`` report) as a reference line.
+
+Every point also carries the training time its checkpoint had cost (``train_seconds``: the
+trainer's clock, validations included) and the held-out position error logged at its step;
+``--levels`` reports, per run, the first checkpoint whose mean success reaches each level (in
+%), its step and its training minutes: the time to success that
+``benchmarks/time_to_success.py`` measures for a whole recipe.
 """
 
 from __future__ import annotations
@@ -52,6 +58,58 @@ def mean_success(results: dict[str, Any]) -> float:
     return sum(rates) / len(rates)
 
 
+def checkpoint_train_seconds(checkpoint: Path) -> float | None:
+    """The training time (s) a step checkpoint had cost, from its trainer state; ``None`` for
+    checkpoints written before the trainer kept the clock."""
+    from patchalign.train.checkpoint import load_training_state
+
+    seconds = load_training_state(checkpoint).get("train_seconds")
+    return None if seconds is None else float(seconds)
+
+
+def value_at_step(curve: tuple[list[int], list[float]] | None, step: int) -> float | None:
+    """The value a ``(steps, values)`` curve logged at exactly ``step``, or ``None``."""
+    if curve is None:
+        return None
+    steps, values = curve
+    return next((v for s, v in zip(steps, values) if s == step), None)
+
+
+def first_reaching(points: list[dict[str, Any]], levels: list[float]) -> dict[str, dict[str, Any] | None]:
+    """``{"50": {"step", "train_minutes", "success", "position_error_cm"} | None}``: per level (a
+    success rate in %), the first point (in step order) whose mean success is at least the level;
+    ``None`` where no point reaches it.
+
+    Points are ``{"step", "success" (a fraction), "train_seconds", "position_error_cm"}``, the
+    last two possibly ``None``. "First" is by step, not by the best point, and a level reached
+    and lost again still counts as reached at its first step: the time a user would have had a
+    policy that good, had they evaluated that checkpoint.
+    """
+    ordered = sorted(points, key=lambda p: p["step"])
+    out: dict[str, dict[str, Any] | None] = {}
+    for level in levels:
+        if not 0 < level <= 100:
+            raise ValueError(f"success levels are percentages in (0, 100], got {level}")
+        hit = next((p for p in ordered if 100 * p["success"] >= level - 1e-9), None)
+        out[f"{level:g}"] = None if hit is None else {
+            "step": hit["step"], "success": hit["success"], "position_error_cm": hit.get("position_error_cm"),
+            "train_minutes": None if hit.get("train_seconds") is None else hit["train_seconds"] / 60,
+        }
+    return out
+
+
+def format_levels(label: str, reached: dict[str, dict[str, Any] | None]) -> str:
+    """One line: ``label: 30 % at step 1500 (12.3 min), 40 % at ..., 50 % not reached``."""
+    parts = []
+    for level, hit in reached.items():
+        if hit is None:
+            parts.append(f"{level} % not reached")
+        else:
+            minutes = "training time unknown" if hit["train_minutes"] is None else f"{hit['train_minutes']:.1f} min"
+            parts.append(f"{level} % at step {hit['step']} ({minutes})")
+    return f"{label}: " + ", ".join(parts)
+
+
 def run_curve(args: argparse.Namespace) -> int:
     from patchalign.train.run_metrics import validation_curves
     from patchalign.envs.metaworld.evaluate import evaluate_metaworld
@@ -61,6 +119,7 @@ def run_curve(args: argparse.Namespace) -> int:
     tasks = [t for t in args.tasks.split(",") if t]
     seeds = [int(s) for s in str(args.seeds).split(",") if s != ""]
     steps = [int(s) for s in args.steps.split(",")] if args.steps else None
+    levels = [float(v) for v in args.levels.split(",")] if args.levels else []
     out = Path(args.out)
     curve: dict[str, Any] = {"tasks": tasks, "seeds": seeds, "episodes": args.episodes,
                              "max_steps": args.max_steps, "runs": {}}
@@ -72,6 +131,7 @@ def run_curve(args: argparse.Namespace) -> int:
         curve["ceiling"] = mean_success({"tasks": {t: ceiling["tasks"][t] for t in tasks}})
     for run_dir in runs:
         label = run_label(run_dir)
+        validation_curves_of_run = validation_curves(run_dir)
         points = []
         for step, checkpoint in step_checkpoints(run_dir, steps).items():
             report_dir = out / run_dir.name / f"{step:08d}"
@@ -86,14 +146,20 @@ def run_curve(args: argparse.Namespace) -> int:
                 )
                 write_report(results, report_dir, title=f"{label}, step {step}")
             points.append({"step": step, "success": mean_success(results),
-                           "per_task": {t: sum(v["successes"]) / len(v["successes"]) for t, v in results["tasks"].items()}})
+                           "per_task": {t: sum(v["successes"]) / len(v["successes"]) for t, v in results["tasks"].items()},
+                           "train_seconds": checkpoint_train_seconds(checkpoint),
+                           "position_error_cm": value_at_step(validation_curves_of_run.get("model"), step)})
             log.info("%s step %d: success %.2f", label, step, points[-1]["success"])
-        validation = {name: {"steps": s, "values": v} for name, (s, v) in validation_curves(run_dir).items()}
+        validation = {name: {"steps": s, "values": v} for name, (s, v) in validation_curves_of_run.items()}
         curve["runs"][str(run_dir)] = {"label": label, "success": points, "validation_position_error_cm": validation}
+        if levels:
+            curve["runs"][str(run_dir)]["first_reaching"] = first_reaching(points, levels)
     write_json_atomic(out / "curve.json", curve)
     plot_curve(curve, out / "curve.png")
     for run in curve["runs"].values():
         print(run["label"], " ".join(f"{p['step']}:{100 * p['success']:.0f}%" for p in run["success"]))
+        if "first_reaching" in run:
+            print("  " + format_levels("first reaching", run["first_reaching"]))
     print(f"wrote {out / 'curve.json'}, {out / 'curve.png'}")
     return 0
 
@@ -146,5 +212,7 @@ def register(subparsers) -> None:
                    help="evaluation precision (default auto: bf16 where the device multiplies it natively, else fp32)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--ceiling", help="a 'patchalign eval --oracle' results.json to draw as the ceiling")
+    p.add_argument("--levels", help="comma-separated success levels in %% (e.g. 30,40,50): report the first "
+                   "checkpoint reaching each, with its step and training minutes")
     p.add_argument("--out", required=True)
     p.set_defaults(func=run_curve)
