@@ -12,7 +12,7 @@ variants agree, prints a table and writes JSON (atomically) to ``--out``.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_point_ops.py --out benchmarks/results/point_ops.json
+    .venv/bin/python benchmarks/bench_point_ops.py --out benchmarks/results/speed-point-ops/point_ops.json
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ spread over the preset's workspace box with 10% invalid (NaN) pixels, poses insi
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_train.py --out benchmarks/results/train.json
+    .venv/bin/python benchmarks/bench_train.py --out benchmarks/results/speed-train-step-presets/train.json
     .venv/bin/python benchmarks/bench_train.py --only rlbench_b8_fp32_live --repeats 3
 
 The numbers are only as quiet as the machine: the load average is recorded with them.

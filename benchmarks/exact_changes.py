@@ -16,9 +16,9 @@ interleaved, on real Meta-World frames from a store (or synthetic scenes), and r
 of the K regions and of the S tokens were kept.
 
     python benchmarks/exact_changes.py --preset metaworld_cpu --store STORE --batch 16 \
-        --repeats 10 --threads 1 --out benchmarks/results/exact_changes_mw.json
+        --repeats 10 --threads 1 --out benchmarks/results/speed-metaworld-exact-changes/exact_changes_mw.json
     python benchmarks/exact_changes.py --preset metaworld_cpu --fusion patch_grid --store STORE --batch 16 \
-        --precision fp32 --repeats 6 --threads 1 --out benchmarks/results/exact_changes_mw_patch_grid.json
+        --precision fp32 --repeats 6 --threads 1 --out benchmarks/results/speed-metaworld-exact-changes/exact_changes_mw_patch_grid.json
     python benchmarks/exact_changes.py --preset rlbench_single_view --batch 8 --threads 2 \
         --out benchmarks/results/exact_changes_rlbench.json
 """

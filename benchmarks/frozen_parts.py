@@ -13,7 +13,7 @@ Every path uses the same draws of the point subset (the region cache's), so all 
 the same loss up to the backbone's float rounding.
 
     python benchmarks/frozen_parts.py --preset metaworld_cpu --store runs/store_mw5 --fusions patchalign,baseline \\
-        --batch 16 --repeats 10 --threads 1 --out benchmarks/results/frozen_parts_mw.json
+        --batch 16 --repeats 10 --threads 1 --out benchmarks/results/speed-metaworld-exact-changes/frozen_parts_mw.json
 """
 
 from __future__ import annotations

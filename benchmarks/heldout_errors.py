@@ -6,7 +6,7 @@ much earlier. Every checkpoint sees the same validation samples (the reference r
 and the same initial noise, so differences are paired (95 % interval over samples)::
 
     .venv/bin/python benchmarks/heldout_errors.py --reference patchalign=runs/ablation/patchalign/seed0 \\
-        baseline=runs/ablation/baseline/seed0 ... --out results/ablation_mw5/heldout_errors.json
+        baseline=runs/ablation/baseline/seed0 ... --out results/metaworld-medium5-measured-target-table3/heldout_errors.json
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Each statement runs in its own ``python -c`` process (wall clock, interpreter start included),
 the statements alternating, ``--repeats`` rounds; medians and the ratio to ``import torch``.
 
-    python benchmarks/import_time.py --repeats 7 --out benchmarks/results/import_time.json
+    python benchmarks/import_time.py --repeats 7 --out benchmarks/results/speed-import-time/import_time.json
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ Extra placements for a search: ``--placement name=base:x,y,z[:lx,ly,lz[:fovy]]``
 Usage::
 
     MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/metaworld_camera_coverage.py \\
-        --cameras corner2,corner2_dp3 --out benchmarks/results/metaworld_camera_coverage.json
+        --cameras corner2,corner2_dp3 --out benchmarks/results/metaworld-camera-coverage/metaworld_camera_coverage.json
 """
 
 from __future__ import annotations

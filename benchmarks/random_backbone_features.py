@@ -11,7 +11,7 @@ a random RN50 is its shortcut path only. This script measures, for both random i
   total variance of layer-2 features over the 8×8 patches of the box scenes (1 = perfectly
   colour-coded, 0 = colour-blind).
 
-Usage: python benchmarks/random_backbone_features.py [--out benchmarks/results/random_backbone.json]
+Usage: python benchmarks/random_backbone_features.py [--out benchmarks/results/random-clip-backbone/random_backbone.json]
 """
 
 from __future__ import annotations

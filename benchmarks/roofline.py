@@ -8,7 +8,7 @@ divides. Elementwise work, memory traffic and per-op overhead are left out, so t
 lower bound no implementation of the same model can beat on this machine::
 
     .venv/bin/python benchmarks/roofline.py --config rlbench --batch 8 --threads 2 \\
-        --out benchmarks/results/roofline_rlbench.json
+        --out benchmarks/results/speed-rlbench-targets/a7c6327/roofline_rlbench.json
 
 Counted after one warm-up step, as a training loop runs: the frozen language encoder's
 per-sentence cache is filled (the text tower is not part of a step), the PointNet's

@@ -24,7 +24,7 @@ run as ratios. Set up and run::
     git clone https://github.com/nickgkan/3d_diffuser_actor /path/3dda   # or the library's fetch
     pip install einops
     python benchmarks/side_by_side_3dda.py --repo /path/3dda --threads 2 --repeats 10 \\
-        --out benchmarks/results/side_by_side_3dda.json
+        --out benchmarks/results/speed-3dda-side-by-side/side_by_side_3dda.json
 """
 
 from __future__ import annotations

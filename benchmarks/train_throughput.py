@@ -8,7 +8,7 @@ git worktree, the working tree from ``src/``; fresh processes, the trees alterna
 swapped every round, so load from other users falls on both alike::
 
     .venv/bin/python benchmarks/train_throughput.py --base 3141bd7 --store runs/store_mw5 --rounds 3 \\
-        --base-set 'data.cameras=["corner2_dp3"]' --out benchmarks/results/train_throughput_3141bd7.json
+        --base-set 'data.cameras=["corner2_dp3"]' --out benchmarks/results/speed-metaworld-train-throughput/006c637_vs_3141bd7.json
 
 Both trees get the same ``--set`` overrides (logging every step, no validation or checkpoint
 inside the timed steps, and the precision the new tree's ``auto`` resolves to on this machine,
