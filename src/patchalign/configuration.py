@@ -166,7 +166,7 @@ class PolicyConfig:
     prediction_type: str = "epsilon"
     """What the denoiser predicts for positions and rotations: ``epsilon`` (the noise; 3DDA and
     the paper) or ``sample`` (the clean trajectory, with the loss on it). On small data and
-    few diffusion steps ``sample`` fits far faster (RESULTS.md, Meta-World)."""
+    few diffusion steps ``sample`` fits far faster (docs/simulated-benchmarks.md, Meta-World)."""
     sampler: str = "ddpm"
     """Inference sampler: ``ddpm`` (the full chain, the paper's), ``ddim`` (few steps; ancestral
     or deterministic by ``ddim_eta``) or ``dpmsolver`` (diffusers' DPM-Solver++, second order,

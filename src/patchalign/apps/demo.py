@@ -42,7 +42,7 @@ STARTUP_SECONDS = 90.0
 EVAL_MARGIN = 1.1
 # Training steps at most: each trainer plans its learning-rate schedule to end with its share of
 # the budget (schedule_horizon "budget"), up to this many steps, where 6000 steps did better on
-# these tasks than the preset's 2000 (RESULTS.md, sections 2 and 7).
+# these tasks than the preset's 2000 (docs/experiments/metaworld-demo3-10demos-6000steps.md).
 MAX_STEPS = 6000
 # Where the variants' trainers publish their budget plans (TrainConfig.schedule_peers), under runs/.
 SCHEDULE_PLANS = "schedule_plans"

@@ -18,7 +18,7 @@ episode format (docs/contracts.md) that every patchalign reader produces:
   effort). Executed by a :class:`~.controller.PositionController` with
   ``gripper="linear"``, commanded targets reproduce the expert's actions
   exactly, where the measured next pose lags the setpoint by centimetres
-  (the closed-loop ceiling in RESULTS.md);
+  (docs/experiments/metaworld-ceiling-commanded-vs-measured.md);
 - ``keyframes``: the frames where the expert's gripper command switches
   between open and closed (the gripper starts open), plus the last frame;
 - only successful episodes are kept, each stopped ``steps_after_success``
