@@ -9,10 +9,11 @@ grouping (point subset, FPS, kNN) are timed again on their own without autograd,
 forward pass. Medians over ``--steps`` steps after ``--warmup``::
 
     python benchmarks/step_parts.py --store runs/store_mw5 --fusion patchalign --threads 1 \\
-        --out benchmarks/results/step_parts_patchalign.json
+        --out benchmarks/results/speed-metaworld-train-throughput/step_parts_patchalign.json
 
 The parts add up to the step (``sum_of_parts_s`` against ``step_s``: a full ``train_step`` timed
-between them), which is how the figures in BENCHMARKS.md ("Sixteenth session") were read.
+between them), which is how the figures of docs/experiments/speed-metaworld-train-throughput.md
+(4484200) were read.
 """
 
 from __future__ import annotations

@@ -121,8 +121,9 @@ class PolicyConfig:
     pointnet_checkpoint_chunks: int = 8
     """Training only: run the region PointNet over this many chunks of groups, each under
     activation checkpointing (exact: groups are independent). Its (B, K, M, 128) activations
-    are most of a step's memory, and recomputing them costs little on CPU (BENCHMARKS.md,
-    memory). 0 or 1 = off (a GPU with memory to spare saves the recomputation)."""
+    are most of a step's memory, and recomputing them costs little on CPU
+    (docs/experiments/speed-rlbench-targets.md, memory). 0 or 1 = off (a GPU with memory to
+    spare saves the recomputation)."""
     region_min_z: float | None = None
     """World height (m) at or below which points are left out of the point branch (the region
     FPS/kNN/PointNet, and patch-grid windows): e.g. just above a table top, so that the 3D tokens
@@ -176,7 +177,7 @@ class PolicyConfig:
     ddim_eta: float = 1.0
     """DDIM's stochasticity: 0 = the deterministic ODE sampler, 1 = ancestral sampling over the
     same few steps (fresh noise at each, like the DDPM chain). Measured on a Meta-World
-    checkpoint's held-out set (BENCHMARKS.md, accuracy versus steps): with eta = 1, 5 and 10
+    checkpoint's held-out set (docs/experiments/speed-few-step-sampling.md): with eta = 1, 5 and 10
     steps are as accurate as the 50-step DDPM chain; deterministic DDIM (eta = 0) is not
     (+0.7 cm and +2.4 deg at 10 steps)."""
     timestep_spacing: str = "leading"

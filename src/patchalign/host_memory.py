@@ -7,8 +7,8 @@ kernel once more than its trim threshold is free there: either way the next step
 fresh pages, one page fault and one zeroed 4 KiB page at a time. Raising the mmap threshold to
 glibc's largest (32 MiB on 64-bit) and the trim threshold to 2 GiB keeps those pages in the
 process. Nothing computed changes; the process keeps its peak heap instead of shrinking after it
-(BENCHMARKS.md, "Fourteenth session: the same benchmark beside two trainings, and three small exact
-changes").
+(docs/experiments/speed-metaworld-train-throughput.md, the
+allocator measurement at a747f2d).
 
 Only glibc has ``mallopt`` with these meanings; elsewhere (macOS, musl, Windows) this does nothing.
 """

@@ -3,7 +3,7 @@
 bf16 autocast pays only where the hardware multiplies bf16 natively: CUDA GPUs that report
 bf16 support, and CPUs with AMX-BF16 or AVX512-BF16. On a CPU without them (AVX2-only, e.g.
 AMD EPYC Zen 2/3) oneDNN has no bf16 kernels and PyTorch falls back to a reference path that is
-tens of times slower than fp32 (BENCHMARKS.md, "bf16 on a CPU without native bf16"). ``"auto"``
+tens of times slower than fp32 (docs/experiments/speed-bf16-without-native.md). ``"auto"``
 therefore means bf16 where it is native and fp32 elsewhere; an explicit ``"bf16"`` is honoured
 everywhere, with a warning where it will be slow.
 """

@@ -173,7 +173,8 @@ def run_demo(args: argparse.Namespace) -> int:
 
     variants = ["patchalign"] if args.skip_baseline else ["patchalign", "baseline"]
     # One torch thread per process: on a 2-core machine with other work, two threads per process
-    # collapse (BENCHMARKS.md); two variants then train side by side, one core each.
+    # collapse (docs/experiments/speed-train-step-presets.md); two variants then train side by
+    # side, one core each.
     parallel = len(variants) > 1 and (os.cpu_count() or 1) >= 2 and not args.sequential
     episode_s = probe_episode_seconds(out, tasks[0], args.seed, args.set or [])
     eval_s = EVAL_MARGIN * episode_s * len(tasks) * args.episodes

@@ -76,7 +76,8 @@ class FrozenCLIPResNet(nn.Module):
     into the convs, stored in that dtype (built on first use, dropped when the weights are
     reloaded or moved): autocast would otherwise cast every frozen weight on every call, and
     each BatchNorm is one more pass over the activations (bf16 prediction at batch 1: backbone
-    ~1.15x faster here, BENCHMARKS.md). The parameters and the state dict stay CLIP's.
+    ~1.15x faster here, docs/experiments/speed-rlbench-targets.md). The parameters and the
+    state dict stay CLIP's.
     """
 
     def __init__(self, visual: nn.Module, levels: list[str]):
@@ -101,7 +102,8 @@ class FrozenCLIPResNet(nn.Module):
         self._compile_options: dict | None = None
         self._register_load_state_dict_pre_hook(self._drop_folded)
         # channels_last sends the 1x1 convs to oneDNN instead of the slow native path on CPU:
-        # RN50 alone 1.08x (fp32) / 1.2x (bf16) faster here, measured (BENCHMARKS.md).
+        # RN50 alone 1.08x (fp32) / 1.2x (bf16) faster here, measured
+        # (docs/experiments/speed-rlbench-targets.md).
         self.to(memory_format=torch.channels_last)
         super().train(False)
 
@@ -117,8 +119,9 @@ class FrozenCLIPResNet(nn.Module):
     def compile_trunk(self, **options) -> None:
         """``torch.compile`` the forward pass with inductor's *freezing*: the frozen weights
         become constants, so convolutions get prepacked weights and fused epilogues (bf16 at
-        batch 1 here: 49 -> 37 ms, BENCHMARKS.md). Valid because nothing here trains; a reload
-        or ``.to()`` recompiles. Compiles on the first call per dtype, device and shape.
+        batch 1 here: 49 -> 37 ms, docs/experiments/speed-rlbench-targets.md). Valid because
+        nothing here trains; a reload or ``.to()`` recompiles. Compiles on the first call per
+        dtype, device and shape.
         """
         self._compile_options = {"dynamic": False, **options}
         self._compiled.clear()

@@ -245,7 +245,7 @@ def _fps_torch(xyz: torch.Tensor, k: int, mask: torch.Tensor, start_idx: torch.T
     Keeps, for every point, its squared distance to the nearest chosen point
     and picks the argmax. Coordinates are stored as (B, 3, N) so each
     per-axis difference is a contiguous row, and every step writes into
-    preallocated buffers, which is what makes it fast on CPU (BENCHMARKS.md, point ops).
+    preallocated buffers, which is what makes it fast on CPU (docs/experiments/speed-point-ops.md).
     """
     batch, n, _ = xyz.shape
     dtype = _work_dtype(xyz)
@@ -389,7 +389,7 @@ def k_nearest(
         backend: "torch" (exact brute force in blocks, CPU or CUDA), "kdtree"
             (SciPy ``cKDTree``, CPU, float64 distances), or "auto": the k-d
             tree for CPU tensors when SciPy is installed (faster than the best brute
-            force on CPU, BENCHMARKS.md), torch otherwise.
+            force on CPU, docs/experiments/speed-point-ops.md), torch otherwise.
 
     Returns:
         (B, Q, k) int64 indices into N, sorted by increasing distance. Only

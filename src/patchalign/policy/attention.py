@@ -58,7 +58,7 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor
     """
     if q.device.type == "cpu" and q.dtype == torch.bfloat16:
         # SDPA's fused CPU kernel is slow in bf16 at these narrow head widths: forward + backward
-        # lose to three plain ops on CPU (BENCHMARKS.md); in fp32 it wins.
+        # lose to three plain ops on CPU (docs/experiments/speed-rlbench-targets.md); in fp32 it wins.
         scores = (q * scale) @ k.transpose(-1, -2)
         if mask is not None:
             scores = scores.masked_fill(~mask, float("-inf"))
@@ -73,7 +73,8 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor
         return probs.to(v.dtype) @ v
     # SDPA's fused CPU kernel needs one head width for q, k and v; ours differ (q/k carry the
     # rotary code). Zero-padding the narrower side changes no dot product and no output
-    # channel we keep, and is faster per prediction than the unfused path (BENCHMARKS.md).
+    # channel we keep, and is faster per prediction than the unfused path
+    # (docs/experiments/speed-rlbench-targets.md).
     qk_dim, v_dim = q.shape[-1], v.shape[-1]
     width = max(qk_dim, v_dim)
     if qk_dim < width:

@@ -88,11 +88,11 @@ class PatchAlignPolicy(nn.Module):
         ``"backbone"``: the frozen RN50, with inductor's freezing (its weights become constants);
         ``"encode_context"``: the expert's once-per-prediction observation layers; ``"denoise"``:
         one sampler step, bound by per-op overhead. All three, bf16 prediction at batch 1 on
-        this CPU: see BENCHMARKS.md ("Compiled policy"). Compilation happens on the first call
-        per input shape (tens of seconds here) and needs a C++ compiler on CPU. ``options`` go
-        to ``torch.compile`` (default ``dynamic=False``: a policy sees one batch shape); on
-        CUDA, ``mode="reduce-overhead"`` adds CUDA graphs (not measured here: no GPU). Weights,
-        results and checkpoints are unchanged.
+        this CPU: see docs/experiments/speed-rlbench-targets.md (compiled policy). Compilation
+        happens on the first call per input shape (tens of seconds here) and needs a C++
+        compiler on CPU. ``options`` go to ``torch.compile`` (default ``dynamic=False``: a
+        policy sees one batch shape); on CUDA, ``mode="reduce-overhead"`` adds CUDA graphs (not
+        measured here: no GPU). Weights, results and checkpoints are unchanged.
         """
         unknown = [p for p in parts if p not in COMPILABLE_PARTS]
         if unknown:
@@ -267,7 +267,8 @@ class PatchAlignPolicy(nn.Module):
         current = batch["gripper_history"][:, -1, :3].float()
         # On CPU under bf16 autocast only the encoding gains (convolutions, large matmuls); a
         # denoising step is op-overhead bound and bf16 only adds casts (slower per step at
-        # batch 1, BENCHMARKS.md), so the steps run in fp32 on the encoded context.
+        # batch 1, docs/experiments/speed-rlbench-targets.md), so the steps run in fp32 on the
+        # encoded context.
         fp32_steps = device.type == "cpu" and torch.is_autocast_enabled("cpu")
 
         def observe() -> ExpertContext:

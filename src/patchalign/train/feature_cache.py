@@ -57,7 +57,8 @@ class FeatureCache:
         """Features of samples ``(episode, frame)``: ``{level: (B, ncam, C, h, w) float32}``."""
         rows = [self.offsets[int(e)] + int(f) for e, f in zip(episodes, frames)]
         # One slice per row, then one stack: numpy's fancy indexing of a memory-mapped array
-        # reads the same bytes several times slower (BENCHMARKS.md).
+        # reads the same bytes several times slower
+        # (docs/experiments/speed-metaworld-train-throughput.md).
         return {name: torch.from_numpy(np.stack([arr[r] for r in rows]).astype(np.float32, copy=False))
                 for name, arr in self.arrays.items()}
 

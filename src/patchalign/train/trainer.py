@@ -146,7 +146,8 @@ def optimizer_kernels(device: torch.device) -> dict[str, bool | None]:
     """How Adam runs its update: the fused kernel (one pass over each parameter for all update
     terms) where torch has one, else foreach (one multi-tensor kernel per term). torch's own
     default on a CPU is the per-parameter Python loop, mostly dispatch overhead at ~150
-    tensors (BENCHMARKS.md); all three give the same update to float rounding."""
+    tensors (docs/experiments/speed-metaworld-train-throughput.md); all three give the same
+    update to float rounding."""
     if device.type in ("cpu", "cuda"):
         return {"fused": True, "foreach": None}
     return {"fused": None, "foreach": True}
