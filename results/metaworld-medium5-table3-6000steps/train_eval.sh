@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# usage: SEED=s [SRC=tree/src] train_eval.sh variant   (train 6000 steps on store_mw5, then evaluate 10 eps x seeds 0,1,2)
+# usage: SEED=s SRC=tree/src train_eval.sh variant   (train 6000 steps on store_mw5, then evaluate 10 eps x seeds 0,1,2)
 set -eu
 v=$1; s=${SEED:-0}
 cd /work/runs
-export PYTHONPATH=${SRC:-/work/snap11/src} MUJOCO_GL=egl OMP_NUM_THREADS=1 HF_HUB_OFFLINE=1
+export PYTHONPATH=${SRC:?set SRC to a source tree (the runs used ee6041b, bb3b112 and a747f2d)} MUJOCO_GL=egl OMP_NUM_THREADS=1 HF_HUB_OFFLINE=1
 PA=/work/main/.venv/bin/patchalign
 echo "start train $v s$s $(date -u +%FT%T)"
 $PA train --preset metaworld_cpu --data store_mw5 --out mw5L_${v}_s$s --max-steps 6000 \
