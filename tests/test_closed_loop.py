@@ -99,6 +99,9 @@ def test_observation_batch_scales_uint8_and_resizes():
     np.testing.assert_allclose(batch["rgb"][0].numpy(), rgb / 255.0, rtol=1e-6)
     np.testing.assert_array_equal(batch["pcd"][0].numpy(), pcd)
     assert batch["instruction"] == ["i"] and batch["gripper_history"].shape == (1, 3, 8)
+    assert batch["region_floor"].shape == (1,) and torch.isnan(batch["region_floor"]).all()
+    raised = Observation(pose=_pose(0.0), instruction="i", task="t", rgb=rgb, pcd=pcd, region_floor=0.055)
+    assert float(observation_batch(raised, np.zeros((3, 8), np.float32))["region_floor"][0]) == pytest.approx(0.055)
     small = observation_batch(obs, np.zeros((3, 8), np.float32), image_size=(2, 2))
     assert small["rgb"].shape == (1, 2, 3, 2, 2) and small["pcd"].shape == (1, 2, 3, 2, 2)
     with pytest.raises(ValueError, match=r"\(ncam, 3, H, W\)"):

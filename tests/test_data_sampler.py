@@ -387,3 +387,17 @@ def test_random_rescale_is_reproducible_and_scales_in_range() -> None:
     assert batch["task"] == ["x"] * 4
     with pytest.raises(ValueError, match="scale_range"):
         RandomRescale(scale_range=(1.2, 0.8))
+
+
+def test_samples_carry_the_episodes_recorded_support_height(tmp_path: Path) -> None:
+    store = EpisodeStore.create(tmp_path / "store")
+    store.write_episode(hand_episode())                      # no height recorded
+    raised = hand_episode()
+    raised.meta = {"region_floor_z": 0.055}
+    store.write_episode(raised)
+    ds = EpisodeDataset(store, SamplerConfig(mode="trajectory", horizon=3))
+    floors = {ds.sample_location(i)[0]: ds[i]["region_floor"] for i in range(len(ds))}
+    assert torch.isnan(floors[0]) and floors[0].shape == () and floors[0].dtype == torch.float32
+    assert float(floors[1]) == pytest.approx(0.055)
+    batch = collate_samples([ds[0], ds[len(ds) - 1]])
+    assert batch["region_floor"].shape == (2,)

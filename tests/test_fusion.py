@@ -239,3 +239,47 @@ def test_patchalign_tokens_read_only_encoded_regions():
         assert used.sum() < used.numel()  # the test would not see a difference otherwise
         read = torch.gather(regions.features, 1, scene.patch_region.unsqueeze(-1).expand(-1, -1, full.shape[-1]))
     assert torch.allclose(read, matched, atol=1e-6)
+
+
+def test_each_observation_can_bring_its_own_table_cut():
+    """With region_floor_from_observation, a sample's finite ``floor`` replaces region_min_z for
+    that sample alone; NaN falls back to region_min_z (or to no cut where there is none); without
+    the switch the floors are ignored. Known values against the per-pixel rule."""
+    bounds = tiny_config()
+    z_lo, z_hi = bounds.workspace_lower[2], bounds.workspace_upper[2]
+    low, high = z_lo + 0.25 * (z_hi - z_lo), z_lo + 0.6 * (z_hi - z_lo)
+    g = torch.Generator().manual_seed(7)
+    lo, hi = torch.tensor(bounds.workspace_lower), torch.tensor(bounds.workspace_upper)
+    pcd = lo.view(3, 1, 1) + (hi - lo).view(3, 1, 1) * torch.rand(3, 1, 3, 8, 8, generator=g)
+    floor = torch.tensor([high, float("nan"), low])
+    z = pcd[:, 0, 2]
+
+    cfg = tiny_config(region_min_z=low, region_floor_from_observation=True)
+    _, valid, above = scene_geometry(pcd, cfg, floor=floor)
+    assert torch.equal(above[0, 0], valid[0, 0] & (z[0] > high))
+    assert torch.equal(above[1, 0], valid[1, 0] & (z[1] > low))   # NaN: the config's height
+    assert torch.equal(above[2, 0], valid[2, 0] & (z[2] > low))
+
+    no_default = tiny_config(region_floor_from_observation=True)
+    _, valid, above = scene_geometry(pcd, no_default, floor=floor)
+    assert torch.equal(above[0, 0], valid[0, 0] & (z[0] > high))
+    assert torch.equal(above[1, 0], valid[1, 0])                  # NaN and no default: no cut
+    assert scene_geometry(pcd, no_default, floor=torch.full((3,), float("nan")))[2] is None
+
+    with pytest.raises(ValueError, match="one height per sample"):
+        scene_geometry(pcd, cfg, floor=floor[:2])
+    with pytest.raises(ValueError, match="found inf"):
+        scene_geometry(pcd, cfg, floor=torch.tensor([low, float("inf"), low]))
+
+
+def test_the_policy_reads_batch_floors_only_when_its_config_says_so():
+    from conftest import SCENE_LOWER
+    from patchalign import PatchAlignPolicy
+
+    batch = make_batch(tiny_config(), 2, seed=3)
+    batch["region_floor"] = torch.tensor([SCENE_LOWER[2] + 0.1, float("nan")])
+    on = PatchAlignPolicy(tiny_config(region_floor_from_observation=True)).eval()
+    off = PatchAlignPolicy(tiny_config()).eval()
+    _, valid, cut = on.scene_geometry(batch)
+    assert cut is not None and not torch.equal(cut[0], valid[0]) and torch.equal(cut[1], valid[1])
+    assert off.scene_geometry(batch)[2] is None

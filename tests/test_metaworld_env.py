@@ -36,6 +36,16 @@ def test_task_tables_cover_all_50_tasks():
     assert len(MEDIUM_TASKS) == 11 and set(MEDIUM_TASKS) <= set(TASK_NAMES)
 
 
+def test_each_task_gives_its_own_support_height():
+    from patchalign.envs.metaworld.tasks import RAISED_TABLE_TOP_Z, TABLE_CLEARANCE, region_floor
+
+    assert region_floor("push-wall-v3") == pytest.approx(TABLE_CLEARANCE)
+    assert region_floor("sweep-into-v3") == pytest.approx(0.05 + TABLE_CLEARANCE)
+    assert all(region_floor(task) > TABLE_CLEARANCE for task in RAISED_TABLE_TOP_Z)
+    with pytest.raises(ValueError, match="valid v3 tasks"):
+        region_floor("sweep-into-v2")
+
+
 def test_unknown_task_lists_valid_names():
     with pytest.raises(ValueError, match="pick-place-v3") as err:
         validate_task("pick-place-v2")

@@ -22,6 +22,7 @@ TINY = [
 ]
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
+CACHED_KEYS = ("region_keep", "region_centers", "region_groups")
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +56,7 @@ def test_cached_regions_give_the_live_loss_and_gradients(store, tmp_path, fusion
     assert trainer.region_cache is not None and trainer.region_cache.draws == 3
     batch = _prepared_batch(trainer)
     assert batch["region_keep"].shape == (3, 128) and batch["region_groups"].shape[1:] == (32, 8)
-    live = {k: v for k, v in batch.items() if not k.startswith("region_")}  # the same draws, computed
+    live = {k: v for k, v in batch.items() if k not in CACHED_KEYS}  # the same draws, computed
     policy = trainer.policy
     loss, grads = _loss_and_gradients(policy, batch)
     live_loss, live_grads = _loss_and_gradients(policy, live)
@@ -65,6 +66,29 @@ def test_cached_regions_give_the_live_loss_and_gradients(store, tmp_path, fusion
     swapped = {**batch, **{k: batch[k].roll(1, dims=0) for k in ("region_keep", "region_centers", "region_groups")}}
     _, swapped_grads = _loss_and_gradients(policy, swapped)
     assert any(not torch.equal(swapped_grads[k], grads[k]) for k in grads if k.startswith("fusion."))
+
+
+def test_cached_regions_cut_each_episode_at_its_own_recorded_floor(store, tmp_path):
+    """With region_floor_from_observation the cache is built with each episode's recorded
+    support height, as the live step cuts it from the batch's region_floor."""
+    source = EpisodeStore.open(store)
+    floors = EpisodeStore.create(tmp_path / "floors")
+    for i, height in enumerate((0.05, None, 0.12)):
+        episode = source[i]
+        episode.meta = {**(episode.meta or {}), **({} if height is None else {"region_floor_z": height})}
+        floors.write_episode(episode)
+    trainer = Trainer(tiny_config(floors.path, "region_cache=auto", "region_cache_draws=2",
+                                  "model.region_floor_from_observation=true"), tmp_path / "run")
+    batch = _prepared_batch(trainer)
+    assert not torch.isnan(batch["region_floor"]).all()
+    live = {k: v for k, v in batch.items() if k not in CACHED_KEYS}
+    loss, grads = _loss_and_gradients(trainer.policy, batch)
+    live_loss, live_grads = _loss_and_gradients(trainer.policy, live)
+    assert torch.equal(loss, live_loss) and all(torch.equal(grads[k], live_grads[k]) for k in grads)
+    # Without the floors the live step cuts elsewhere: the check can fail.
+    cut_globally = {**live, "region_floor": torch.full_like(batch["region_floor"], float("nan"))}
+    other_loss, _ = _loss_and_gradients(trainer.policy, cut_globally)
+    assert not torch.equal(other_loss, live_loss)
 
 
 def test_the_draws_of_a_frame_differ_and_stay_fixed(store, tmp_path):

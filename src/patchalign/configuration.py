@@ -129,6 +129,10 @@ class PolicyConfig:
     FPS/kNN/PointNet, and patch-grid windows): e.g. just above a table top, so that the 3D tokens
     describe objects and the robot rather than the table. Patches keep those points for their
     positions and validity. ``None``: every valid point (the paper)."""
+    region_floor_from_observation: bool = False
+    """Take that height per observation where the observation gives one (``batch["region_floor"]``:
+    the support surface a benchmark knows for its task, e.g. Meta-World's raised tables), and
+    ``region_min_z`` only where it gives none (NaN). False: ``region_min_z`` for every observation."""
     region_offset_scale: float = 5.0
     """Center-relative offsets (in normalised workspace units) are multiplied by this before the
     PointNet so that a typical group spans about [-1, 1] (*choice*)."""
@@ -255,6 +259,8 @@ class PolicyConfig:
                     f"[{self.workspace_lower[2]}, {self.workspace_upper[2]})"
                 )
             self.region_min_z = float(self.region_min_z)
+        if not isinstance(self.region_floor_from_observation, bool):
+            raise ValueError(f"region_floor_from_observation must be true or false, got {self.region_floor_from_observation!r}")
         if self.prediction_type not in PREDICTION_TYPES:
             raise ValueError(f"unknown prediction_type {self.prediction_type!r}; expected one of {PREDICTION_TYPES}")
         if self.sampler not in SAMPLERS:

@@ -28,6 +28,10 @@ from patchalign.geometry import check_unit_quaternion, depth_to_world
 
 # Width of one end-effector state / action: xyz, quaternion xyzw, openness.
 POSE_DIM = 8
+# The ``meta`` key of the support surface's world height (m), recorded by a collector whose
+# benchmark knows it (Meta-World: the task's table top plus a clearance). The sampler hands it
+# to the policy as ``region_floor``: the table cut of its point branch for that episode.
+REGION_FLOOR_KEY = "region_floor_z"
 # Tolerance on |q| - 1 for stored quaternions (float32 round-off is ~1e-7;
 # readers converting from Euler angles stay well inside this).
 QUATERNION_ATOL = 1e-3

@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset, Sampler
 
+from patchalign.data.episode import REGION_FLOOR_KEY
 from patchalign.data.store import EpisodeMeta, EpisodeStore
 
 Mode = Literal["keypose", "trajectory"]
@@ -174,7 +175,9 @@ class EpisodeDataset(Dataset):
         Returns:
             ``rgb`` (ncam, 3, H, W) float32 in [0, 1], ``pcd`` (ncam, 3, H, W)
             float32 (NaN invalid), ``gripper_history`` (nhist, 8), ``action``
-            (L, 8), ``instruction`` and ``task`` str, ``episode``/``frame`` int.
+            (L, 8), ``instruction`` and ``task`` str, ``region_floor`` () float32
+            (the episode's recorded support height, NaN if none),
+            ``episode``/``frame`` int.
         """
         if not -len(self) <= index < len(self):
             raise IndexError(f"sample {index} out of range for {len(self)} samples")
@@ -196,6 +199,7 @@ class EpisodeDataset(Dataset):
             "gripper_history": torch.from_numpy(history_window(proprio, t, self.config.nhist)),
             "action": torch.from_numpy(self._target(meta, low, t, target)),
             "task": meta.task,
+            "region_floor": torch.tensor(region_floor_of(meta), dtype=torch.float32),
             "episode": ep,
             "frame": t,
         }
@@ -221,6 +225,12 @@ class EpisodeDataset(Dataset):
                 f"episodes give samples of different (ncam, H, W): {sorted(shapes)}; "
                 "select the same cameras (SamplerConfig.cameras) and/or set SamplerConfig.image_size"
             )
+
+
+def region_floor_of(meta: EpisodeMeta) -> float:
+    """The episode's recorded support height (m), or NaN when the store records none."""
+    value = (meta.meta or {}).get(REGION_FLOOR_KEY)
+    return float("nan") if value is None else float(value)
 
 
 # ------------------------------------------------------------ target rules

@@ -44,6 +44,10 @@ class Observation:
         rgb: ``(ncam, 3, H, W)`` uint8, or float in [0, 1]; ``None`` on steps whose images
             were not rendered (allowed only while the policy's queue is not empty).
         pcd: ``(ncam, 3, H, W)`` world xyz per pixel (m), the same cameras; ``None`` with ``rgb``.
+        region_floor: world height (m) of the support surface the scene stands on, where the
+            benchmark knows it (Meta-World: the task's table top plus a clearance); policies
+            with ``region_floor_from_observation`` leave the points at or below it out of their
+            point branch. ``None``: not given (the policy's ``region_min_z`` applies).
     """
 
     pose: np.ndarray
@@ -51,6 +55,7 @@ class Observation:
     task: str
     rgb: Any = None
     pcd: Any = None
+    region_floor: float | None = None
 
     @property
     def has_images(self) -> bool:
@@ -89,7 +94,8 @@ def observation_batch(obs: Observation, history: np.ndarray, *, device: str = "c
 
     Returns:
         ``{"rgb": (1, ncam, 3, H, W) float32 in [0, 1], "pcd": (1, ncam, 3, H, W) float32,
-        "instruction": [str], "gripper_history": (1, nhist, 8), "task": [str]}``.
+        "instruction": [str], "gripper_history": (1, nhist, 8), "task": [str],
+        "region_floor": (1,) float32}`` (NaN where the observation gives no floor).
     """
     import torch
 
@@ -114,6 +120,8 @@ def observation_batch(obs: Observation, history: np.ndarray, *, device: str = "c
         "instruction": [obs.instruction],
         "gripper_history": torch.from_numpy(history).to(device)[None],
         "task": [obs.task],
+        "region_floor": torch.tensor([np.nan if obs.region_floor is None else float(obs.region_floor)],
+                                     dtype=torch.float32, device=device),
     }
 
 

@@ -160,7 +160,8 @@ class PatchAlignPolicy(nn.Module):
 
     def scene_geometry(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """:func:`scene_geometry` of the batch's ``pcd``, moved by its ``scene_shift`` if any."""
-        return scene_geometry(batch["pcd"], self.config, shift=batch.get("scene_shift"))
+        floor = batch.get("region_floor") if self.config.region_floor_from_observation else None
+        return scene_geometry(batch["pcd"], self.config, shift=batch.get("scene_shift"), floor=floor)
 
     def patch_positions(self, pcd_norm: torch.Tensor, pixel_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """:func:`~patchalign.fusion.patch_positions` of :meth:`scene_geometry`'s output, as this
@@ -411,11 +412,13 @@ class PatchAlignPolicy(nn.Module):
 
 
 def scene_geometry(pcd: torch.Tensor, config: PolicyConfig, shift: torch.Tensor | None = None,
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+                   floor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """XYZ images ``(B, ncam, 3, H, W)`` in metres -> the model's frame and what of it is usable.
 
     ``shift (B, 3)`` (metres) moves every valid point after the workspace crop and the table cut,
     which stay those of the observed cloud (translation augmentation, ``data/augment.py``).
+    ``floor (B,)`` (metres, NaN = none given) is each observation's own table cut, in place of
+    ``config.region_min_z`` where it is given (``region_floor_from_observation``).
 
     Returns:
         ``pcd_norm (B, ncam, 3, H, W)`` normalised to the workspace box (0 where invalid),
@@ -440,17 +443,34 @@ def scene_geometry(pcd: torch.Tensor, config: PolicyConfig, shift: torch.Tensor 
     pcd_norm.masked_fill_(~pixel_valid.unsqueeze(2), 0.0)
     region_valid = None
     # The baseline has no point branch (regions or patch-grid windows) to read region_valid.
-    if config.region_min_z is not None and config.fusion != "baseline":
+    cut = _region_floor(config, floor, pcd)
+    if cut is not None and config.fusion != "baseline":
         # The support surface stays in the patches' positions but not in the point branch,
         # whose regions then cover objects and the robot; a sample with nothing above the
         # surface keeps all its points.
-        above = pixel_valid & (pcd[:, :, 2] > config.region_min_z)
+        above = pixel_valid & (pcd[:, :, 2] > cut.view(-1, 1, 1, 1))
         some = above.flatten(1).any(dim=1)[:, None, None, None]
         region_valid = torch.where(some, above, pixel_valid)
     if shift is not None:
         step = (shift.to(pcd.dtype) / (hi - lo) * 2)[:, None, :, None, None]
         pcd_norm = torch.where(pixel_valid.unsqueeze(2), pcd_norm + step, pcd_norm)
     return pcd_norm, pixel_valid, region_valid
+
+
+def _region_floor(config: PolicyConfig, floor: torch.Tensor | None, pcd: torch.Tensor) -> torch.Tensor | None:
+    """``(B,)`` heights of the table cut per sample (-inf: no cut), or ``None`` for no cut at all:
+    the observation's ``floor`` where given (finite), else ``config.region_min_z``."""
+    default = config.region_min_z
+    if floor is None:
+        return None if default is None else torch.full((pcd.shape[0],), default, dtype=pcd.dtype, device=pcd.device)
+    floor = torch.as_tensor(floor, dtype=pcd.dtype, device=pcd.device).reshape(-1)
+    if floor.shape[0] != pcd.shape[0]:
+        raise ValueError(f"batch['region_floor'] must hold one height per sample ({pcd.shape[0]}), got {floor.shape[0]}")
+    if torch.isinf(floor).any():
+        raise ValueError("batch['region_floor'] must be finite heights in metres or NaN (none given), found inf")
+    fallback = float("-inf") if default is None else default
+    cut = torch.where(torch.isnan(floor), torch.full_like(floor, fallback), floor)
+    return None if torch.isneginf(cut).all() else cut
 
 
 def _sample_generators(batch: dict[str, Any], device: torch.device,

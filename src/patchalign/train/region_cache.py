@@ -67,6 +67,7 @@ class RegionCache:
             "image_size": model.image_size,
             "workspace": [list(model.workspace_lower), list(model.workspace_upper)],
             "region_min_z": model.region_min_z,
+            "region_floor_from_observation": model.region_floor_from_observation,
             "num_points": model.num_points,
             "num_regions": model.num_regions,
             "region_size": model.region_size,
@@ -96,6 +97,7 @@ class RegionCache:
 @torch.no_grad()
 def _build(store: EpisodeStore, sampler: SamplerConfig, model: PolicyConfig, key: dict, tmp: Path,
            batch_size: int) -> None:
+    from patchalign.data.sampler import region_floor_of
     from patchalign.policy.modeling import scene_geometry
 
     encoder = RegionEncoder(num_points=model.num_points, num_regions=model.num_regions,
@@ -113,7 +115,10 @@ def _build(store: EpisodeStore, sampler: SamplerConfig, model: PolicyConfig, key
     }
     offsets: dict[int, int] = {}
     for ep, frames, row, _, pcd in frame_batches(store, cameras, batch_size, sampler.output_size, offsets):
-        pcd_norm, pixel_valid, region_valid = scene_geometry(pcd, model)
+        # The episode's own table cut, as the training batch carries it (region_floor).
+        floor = torch.full((len(frames),), region_floor_of(store.episode_meta(ep)))
+        pcd_norm, pixel_valid, region_valid = scene_geometry(
+            pcd, model, floor=floor if model.region_floor_from_observation else None)
         points, valid = region_cloud(pcd_norm, pixel_valid if region_valid is None else region_valid)
         for d in range(draws):
             generators = [torch.Generator().manual_seed(draw_seed(ep, f, d)) for f in frames]

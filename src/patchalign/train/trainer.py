@@ -52,6 +52,8 @@ from patchalign.atomic import write_json_atomic
 from patchalign.data import EpisodeDataset, EpisodeStore, EpochSampler, collate_samples, split_episodes
 from patchalign.train.feature_cache import sampler_config_for
 from patchalign.data.augment import rescale_rgb_pcd, translate_poses, translation_offsets
+from patchalign.data.episode import REGION_FLOOR_KEY
+from patchalign.data.sampler import region_floor_of
 from patchalign.configuration import WEIGHTS_NAME
 from patchalign.locks import LockHeld, exclusive_lock
 from patchalign.policy.modeling import PatchAlignPolicy
@@ -241,6 +243,14 @@ class Trainer:
         self.val_set = EpisodeDataset(self.store, sampler_cfg, val_ids) if val_ids else None
         if len(self.train_set) == 0:
             raise ValueError("the training split has no samples")
+        if cfg.model.region_floor_from_observation and self.is_main:
+            unrecorded = [i for i in range(len(self.store)) if math.isnan(region_floor_of(self.store.episode_meta(i)))]
+            if unrecorded:
+                # Training then cuts these at region_min_z while an evaluation's observations may
+                # bring their task's own floor: the two would see different point branches.
+                log.warning("model.region_floor_from_observation is on but %d of %d episodes record no support "
+                            "height (%s); they fall back to region_min_z=%s. Re-collect the store to record it.",
+                            len(unrecorded), len(self.store), REGION_FLOOR_KEY, cfg.model.region_min_z)
         ncam = self.train_set[0]["rgb"].shape[0]
         if ncam != cfg.model.num_cameras:
             raise ValueError(

@@ -48,7 +48,7 @@ from patchalign.envs.metaworld.controller import openness_from_gripper_command
 from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
 from patchalign.envs.metaworld.seeds import EPISODES_PER_SPACE, episode_seed
 from patchalign.envs.metaworld.defaults import ACTION_TARGETS, DEFAULT_ACTION_TARGET, DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
-from patchalign.envs.metaworld.tasks import DEFAULT_WORKSPACE, expert_policy, validate_task
+from patchalign.envs.metaworld.tasks import DEFAULT_WORKSPACE, expert_policy, region_floor, validate_task
 
 logger = logging.getLogger(__name__)
 
@@ -227,6 +227,7 @@ def record_expert_episode(
             simulation would not be deterministic).
     """
     from patchalign.data import Episode
+    from patchalign.data.episode import REGION_FLOOR_KEY
 
     if action_target not in ACTION_TARGETS:
         raise ValueError(f"action_target must be one of {ACTION_TARGETS}, got {action_target!r}")
@@ -273,6 +274,7 @@ def record_expert_episode(
             "image_size": [env.height, env.width],
             "render_quality": env.render_quality,
             "workspace": env.workspace.to_dict() if env.workspace is not None else None,
+            REGION_FLOOR_KEY: region_floor(env.task),
         },
     )
     return episode, len(rec.rgb)

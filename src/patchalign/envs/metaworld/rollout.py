@@ -37,7 +37,7 @@ from patchalign.envs.metaworld.controller import PositionController
 from patchalign.envs.metaworld.defaults import DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
 from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
 from patchalign.envs.metaworld.seeds import episode_seed
-from patchalign.envs.metaworld.tasks import validate_task
+from patchalign.envs.metaworld.tasks import region_floor, validate_task
 from patchalign.envs.runner import StepOutcome, run_closed_loop
 from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
@@ -180,9 +180,11 @@ def _run(
         bind(env, executed)
     frames = [obs["rgb"][0].transpose(1, 2, 0)] if record_video else []
 
+    floor = region_floor(env.task)
+
     def observation(raw: dict[str, np.ndarray]) -> Observation:
         return Observation(pose=raw["proprio"], instruction=env.instruction, task=env.task,
-                           rgb=raw.get("rgb"), pcd=raw.get("pcd"))
+                           rgb=raw.get("rgb"), pcd=raw.get("pcd"), region_floor=floor)
 
     def step(pose: np.ndarray, images: bool) -> StepOutcome:
         action = controller(env.tcp_setpoint, pose[:3], pose[7])

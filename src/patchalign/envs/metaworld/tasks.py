@@ -202,6 +202,14 @@ def table_top_z(task: str) -> float:
     return RAISED_TABLE_TOP_Z.get(validate_task(task), TABLE_TOP_Z)
 
 
+def region_floor(task: str) -> float:
+    """World height (m) at or below which ``task``'s points are support surface, not scene: its
+    own table top plus :data:`TABLE_CLEARANCE`. Collection records it with every episode and the
+    rollout hands it to the policy with every observation (``Observation.region_floor``), so a
+    policy's point branch leaves the table out on the raised tables too."""
+    return table_top_z(task) + TABLE_CLEARANCE
+
+
 def above_table_workspace(task: str) -> WorkspaceBounds:
     """:data:`ABOVE_TABLE_WORKSPACE` with its lower z above ``task``'s own table top.
 
