@@ -104,7 +104,7 @@ def worker(args: argparse.Namespace, batch: int) -> dict[str, Any]:
 
 def format_table(payload: dict[str, Any]) -> str:
     m = payload["machine"]
-    lines = [f"{m.get('gpu', m['cpu'].get('model name'))}, torch {m['torch']}, rlbench_single_view at "
+    lines = [f"{m.get('gpu', m['cpu'].get('cpu'))}, torch {m['torch']}, rlbench_single_view at "
              f"{payload['image_size']}², {payload['precision']}",
              "| per-GPU batch | step (s) | steps/s | samples/s | peak allocated (GiB) | peak reserved (GiB) | timed steps |",
              "|---:|---:|---:|---:|---:|---:|---:|"]
