@@ -5,8 +5,14 @@
 2. train the ``metaworld_cpu`` preset with ``fusion="patchalign"`` for its share of the
    budget, then — if the budget allows — the 3DDA ``baseline`` with the same share;
 3. evaluate each on fresh episodes (evaluation seeds never overlap collection seeds), with a
-   200-step limit;
+   300-step limit;
 4. print the success table, PatchAlign beside the baseline.
+
+The default tasks, push-wall and coffee-push, are the ones where the paper's claim should show:
+the motion hinges on an object's exact position (the block beside the wall, the mug before the
+machine), which the per-patch region features carry and the RGB-only baseline must infer. On
+tasks whose motion hardly depends on where things are (the reach / button / drawer tasks of
+earlier demos) both variants reach the same rates; the full tables are in RESULTS.md.
 
 Everything lands in ``--out`` and every stage resumes: re-running the command skips finished
 collection, continues unfinished training (from ``checkpoints/last``) and reuses finished
@@ -32,9 +38,15 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 PRESET = "metaworld_cpu"
-DEMO_TASKS = "reach-v3,button-press-topdown-v3,drawer-close-v3"
-# The demo tasks' experts finish in 40-85 steps; RESULTS.md evaluates them with this limit.
-EPISODE_STEPS = 200
+DEMO_TASKS = "push-wall-v3,coffee-push-v3"
+# Why these two, printed with the table (the module docstring says it at length).
+WHY_THESE_TASKS = ("push-wall and coffee-push hinge on an object's exact position, which PatchAlign's "
+                   "per-patch region features carry and the RGB-only baseline must infer; on tasks that do "
+                   "not (reach, drawer-close) both reach the same rates. Full tables, several seeds and "
+                   "budgets: RESULTS.md")
+# The experts finish these tasks in 57-91 steps; RESULTS.md evaluates the medium tasks with this
+# limit (every success of the closed-loop ceiling came within 240 steps).
+EPISODE_STEPS = 300
 # Time outside the trainer's own budget clock: process start, imports, building the policy
 # and the data loader, the final validation and checkpoint, the report.
 STARTUP_SECONDS = 90.0
@@ -214,6 +226,8 @@ def run_demo(args: argparse.Namespace) -> int:
     for task in tasks:
         print(f"| {task} | " + " | ".join(f"{100 * by_task[n][task].mean:.0f}" for n in results) + " |")
     print("| **mean** | " + " | ".join(f"{100 * a.mean:.1f}" for a in aggregates.values()) + " |")
+    if args.tasks == DEMO_TASKS:
+        print(f"why these tasks: {WHY_THESE_TASKS}")
     steps = ", ".join(f"{n} {r['meta'].get('train_steps')}" for n, r in results.items())
     shared = (" (each variant planned the steps that fit its share of the budget; both train the smaller "
               "plan, the slower variant's)") if len(results) > 1 else ""
@@ -229,7 +243,8 @@ def register(subparsers) -> None:
     p.add_argument("--tasks", default=DEMO_TASKS, help=f"Meta-World tasks (default {DEMO_TASKS})")
     p.add_argument("--demos", type=int, default=10, help="expert demos per task")
     p.add_argument("--budget-minutes", type=float, default=30.0, help="total time budget")
-    p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per task")
+    p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task (3D Diffusion Policy's "
+                   "protocol: 20)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1, help="parallel evaluation processes")
     p.add_argument("--videos", type=int, default=0, help="record this many evaluation episodes per task")
