@@ -12,7 +12,11 @@ glibc = pytest.mark.skipif(host_memory._glibc() is None, reason="needs glibc (ma
 
 # A 24 MiB tensor allocated, freed, allocated again. mallinfo2 says how much is mmapped while
 # it lives (hblkhd) and how much free memory the heap holds after it is freed (fordblks), against
-# before it.
+# before it. The heap is trimmed first (malloc_trim(0): at most a page stays free at its top):
+# otherwise the block is carved partly out of the free top chunk the imports left, which
+# `before` already counts as free, and the growth measured falls short of the block by that
+# chunk's size (tens of KiB, varying from run to run with the imports' allocations), so the
+# check failed intermittently while the block was in fact kept.
 PROBE = r"""
 import ctypes, json, sys
 import torch
@@ -23,6 +27,7 @@ class Info(ctypes.Structure):
 libc = ctypes.CDLL("libc.so.6"); libc.mallinfo2.restype = Info
 applied = host_memory.retain_freed_memory() if sys.argv[1] == "on" else None
 size = 24 << 20
+libc.malloc_trim(0)
 before = libc.mallinfo2()
 x = torch.ones(size // 4); live = libc.mallinfo2(); del x
 after = libc.mallinfo2()
