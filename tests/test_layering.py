@@ -65,4 +65,6 @@ def test_the_library_parts_form_no_cycle():
             visit(part, [])
     # the layering the README describes, bottom up
     assert "policy" not in graph["fusion"] and "fusion" in graph["policy"]
-    assert not graph["configuration"], "configuration.py imports nothing"
+    # errors.py (the exception types of bad input) is the floor: every part may raise them.
+    assert not graph["errors"], "errors.py imports nothing of the package"
+    assert graph["configuration"] <= {"errors"}, "configuration.py imports nothing but the error types"

@@ -15,6 +15,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from patchalign.errors import InvalidInputError
+
 # A saved policy folder (save_pretrained, and every training checkpoint) holds these two files.
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -49,7 +51,7 @@ GNFACTOR_UPPER = (0.688, 0.558, 1.552)
 
 def _positive(name: str, value: Any, kind: type = int) -> None:
     if not isinstance(value, kind) or isinstance(value, bool) or value <= 0:
-        raise ValueError(f"PolicyConfig.{name} must be a positive {kind.__name__}, got {value!r}")
+        raise InvalidInputError(f"PolicyConfig.{name} must be a positive {kind.__name__}, got {value!r}")
 
 
 @dataclass
@@ -198,7 +200,7 @@ class PolicyConfig:
         self.workspace_lower = tuple(float(v) for v in self.workspace_lower)
         self.workspace_upper = tuple(float(v) for v in self.workspace_upper)
         if self.fusion not in FUSION_VARIANTS:
-            raise ValueError(f"unknown fusion {self.fusion!r}; expected one of {FUSION_VARIANTS}")
+            raise InvalidInputError(f"unknown fusion {self.fusion!r}; expected one of {FUSION_VARIANTS}")
         for name in (
             "image_size", "num_cameras", "num_history", "horizon", "patch_stride", "embedding_dim",
             "max_instruction_tokens", "num_points", "region_stride", "region_size", "region_dim",
@@ -209,86 +211,90 @@ class PolicyConfig:
                      "num_self_layers", "num_head_layers", "num_inference_steps", "rotary_head_dim"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"PolicyConfig.{name} must be a non-negative int, got {value!r}")
+                raise InvalidInputError(f"PolicyConfig.{name} must be a non-negative int, got {value!r}")
         if len(self.workspace_lower) != 3 or len(self.workspace_upper) != 3:
-            raise ValueError("workspace_lower/workspace_upper must have 3 values (x, y, z)")
+            raise InvalidInputError("workspace_lower/workspace_upper must have 3 values (x, y, z)")
         if any(not math.isfinite(v) for v in self.workspace_lower + self.workspace_upper):
-            raise ValueError("workspace bounds must be finite")
+            raise InvalidInputError("workspace bounds must be finite")
         if any(lo >= hi for lo, hi in zip(self.workspace_lower, self.workspace_upper)):
-            raise ValueError(
+            raise InvalidInputError(
                 f"workspace_lower {self.workspace_lower} must be below workspace_upper "
                 f"{self.workspace_upper} on every axis"
             )
         if self.image_size % self.patch_stride:
-            raise ValueError(
+            raise InvalidInputError(
                 f"image_size {self.image_size} must be a multiple of patch_stride {self.patch_stride}"
             )
         if self.patch_stride not in (8, 16, 32):
-            raise ValueError(f"patch_stride must be 8, 16 or 32 (a CLIP RN50 level), got {self.patch_stride}")
+            raise InvalidInputError(f"patch_stride must be 8, 16 or 32 (a CLIP RN50 level), got {self.patch_stride}")
         if self.embedding_dim % self.num_heads:
-            raise ValueError(
+            raise InvalidInputError(
                 f"embedding_dim {self.embedding_dim} must be divisible by num_heads {self.num_heads}"
             )
         if self.rotary_head_dim % 6:
-            raise ValueError(f"rotary_head_dim must be a multiple of 6 (3 axes × pairs), got {self.rotary_head_dim}")
+            raise InvalidInputError("rotary_head_dim must be a multiple of 6 (3 axes × pairs), got "
+                                    f"{self.rotary_head_dim}")
         if self.num_points % self.region_stride:
-            raise ValueError(f"num_points {self.num_points} must be divisible by region_stride {self.region_stride}")
+            raise InvalidInputError(f"num_points {self.num_points} must be divisible by region_stride "
+                                    f"{self.region_stride}")
         if self.region_size > self.num_points:
-            raise ValueError(f"region_size {self.region_size} exceeds num_points {self.num_points}")
+            raise InvalidInputError(f"region_size {self.region_size} exceeds num_points {self.num_points}")
         if self.language_encoder not in LANGUAGE_ENCODERS:
-            raise ValueError(
+            raise InvalidInputError(
                 f"unknown language_encoder {self.language_encoder!r}; expected one of {LANGUAGE_ENCODERS}"
             )
         if self.random_backbone_init not in ("open_clip", "nondegenerate"):
-            raise ValueError("random_backbone_init must be 'open_clip' or 'nondegenerate'")
+            raise InvalidInputError("random_backbone_init must be 'open_clip' or 'nondegenerate'")
         if self.patch_xyz not in PATCH_XYZ_MODES:
-            raise ValueError(f"unknown patch_xyz {self.patch_xyz!r}; expected one of {PATCH_XYZ_MODES}")
+            raise InvalidInputError(f"unknown patch_xyz {self.patch_xyz!r}; expected one of {PATCH_XYZ_MODES}")
         if not (math.isfinite(self.patch_front_margin) and self.patch_front_margin >= 0):
-            raise ValueError(f"patch_front_margin must be a finite number >= 0 (metres), got {self.patch_front_margin}")
+            raise InvalidInputError("patch_front_margin must be a finite number >= 0 (metres), got "
+                                    f"{self.patch_front_margin}")
         if self.region_min_z is not None:
             if isinstance(self.region_min_z, bool) or not isinstance(self.region_min_z, (int, float)):
-                raise ValueError(f"region_min_z must be a number or None, got {self.region_min_z!r}")
+                raise InvalidInputError(f"region_min_z must be a number or None, got {self.region_min_z!r}")
             if not self.workspace_lower[2] <= self.region_min_z < self.workspace_upper[2]:
-                raise ValueError(
+                raise InvalidInputError(
                     f"region_min_z={self.region_min_z} must lie inside the workspace's z range "
                     f"[{self.workspace_lower[2]}, {self.workspace_upper[2]})"
                 )
             self.region_min_z = float(self.region_min_z)
         if self.prediction_type not in PREDICTION_TYPES:
-            raise ValueError(f"unknown prediction_type {self.prediction_type!r}; expected one of {PREDICTION_TYPES}")
+            raise InvalidInputError(f"unknown prediction_type {self.prediction_type!r}; expected one of "
+                                    f"{PREDICTION_TYPES}")
         if self.sampler not in SAMPLERS:
-            raise ValueError(f"unknown sampler {self.sampler!r}; expected one of {SAMPLERS}")
+            raise InvalidInputError(f"unknown sampler {self.sampler!r}; expected one of {SAMPLERS}")
         if self.timestep_spacing not in TIMESTEP_SPACINGS:
-            raise ValueError(
+            raise InvalidInputError(
                 f"unknown timestep_spacing {self.timestep_spacing!r}; expected one of {TIMESTEP_SPACINGS}"
             )
         if not 0.0 <= self.ddim_eta <= 1.0:
-            raise ValueError(f"ddim_eta must be in [0, 1], got {self.ddim_eta}")
+            raise InvalidInputError(f"ddim_eta must be in [0, 1], got {self.ddim_eta}")
         if self.pointnet_checkpoint_chunks < 0:
-            raise ValueError(f"pointnet_checkpoint_chunks must be >= 0, got {self.pointnet_checkpoint_chunks}")
+            raise InvalidInputError(f"pointnet_checkpoint_chunks must be >= 0, got {self.pointnet_checkpoint_chunks}")
         for name in ("position_schedule", "rotation_schedule"):
             if getattr(self, name) not in BETA_SCHEDULES:
-                raise ValueError(f"unknown {name} {getattr(self, name)!r}; expected one of {BETA_SCHEDULES}")
+                raise InvalidInputError(f"unknown {name} {getattr(self, name)!r}; expected one of {BETA_SCHEDULES}")
         if self.num_inference_steps > self.num_train_timesteps:
-            raise ValueError(
+            raise InvalidInputError(
                 f"num_inference_steps {self.num_inference_steps} exceeds num_train_timesteps "
                 f"{self.num_train_timesteps}"
             )
         if self.sampler == "ddpm" and self.num_inference_steps not in (0, self.num_train_timesteps):
             # DDPM with skipped steps is not the chain the model was trained for; DDIM is.
-            raise ValueError("sampler 'ddpm' runs the full chain; use sampler='ddim' for fewer steps")
+            raise InvalidInputError("sampler 'ddpm' runs the full chain; use sampler='ddim' for fewer steps")
         if not 0.0 < self.context_fraction <= 1.0:
-            raise ValueError(f"context_fraction must be in (0, 1], got {self.context_fraction}")
+            raise InvalidInputError(f"context_fraction must be in (0, 1], got {self.context_fraction}")
         if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+            raise InvalidInputError(f"dropout must be in [0, 1), got {self.dropout}")
         for name in ("rotary_scale", "region_offset_scale", "relative_extent"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"PolicyConfig.{name} must be > 0")
+                raise InvalidInputError(f"PolicyConfig.{name} must be > 0")
         for name in ("position_loss_weight", "rotation_loss_weight", "openness_loss_weight"):
             if getattr(self, name) < 0:
-                raise ValueError(f"PolicyConfig.{name} must be >= 0")
+                raise InvalidInputError(f"PolicyConfig.{name} must be >= 0")
         if not isinstance(self.backbone_weights, str) or not self.backbone_weights:
-            raise ValueError("backbone_weights must be 'openai', 'random' or a path to a weights file")
+            raise InvalidInputError("backbone_weights must be 'openai', 'random' or a path to a weights file")
 
     # --- derived ----------------------------------------------------------------------
     @property
@@ -336,7 +342,7 @@ class PolicyConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
-            raise ValueError(f"unknown PolicyConfig field(s): {unknown}")
+            raise InvalidInputError(f"unknown PolicyConfig field(s): {unknown}")
         return cls(**data)
 
     def to_json(self) -> str:

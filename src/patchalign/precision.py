@@ -16,6 +16,8 @@ import logging
 import warnings
 from pathlib import Path
 
+from patchalign.errors import InvalidInputError
+
 log = logging.getLogger(__name__)
 
 PRECISIONS = ("fp32", "bf16")
@@ -28,7 +30,7 @@ CPU_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 def validate_precision(precision: str) -> str:
     """``precision`` itself, or a ValueError naming the allowed values."""
     if precision not in PRECISION_CHOICES:
-        raise ValueError(f"precision must be one of {PRECISION_CHOICES}, got {precision!r}")
+        raise InvalidInputError(f"precision must be one of {PRECISION_CHOICES}, got {precision!r}")
     return precision
 
 

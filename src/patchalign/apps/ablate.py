@@ -32,7 +32,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from patchalign.apps.arguments import natural_list
 from patchalign.atomic import write_json_atomic
+from patchalign.errors import InvalidInputError
 from patchalign.envs.report import population_std
 from patchalign.precision import PRECISION_CHOICES
 from patchalign.train.run_metrics import TRIVIAL_LINES, validation_curves
@@ -219,13 +221,13 @@ def run_ablation(args: argparse.Namespace) -> int:
     variants = [v for v in args.variants.split(",") if v]
     unknown = [v for v in variants if v not in FUSION_VARIANTS]
     if unknown:
-        raise SystemExit(f"unknown variant(s) {unknown}; choose from {', '.join(FUSION_VARIANTS)}")
-    seeds = [int(s) for s in str(args.seeds).split(",") if s != ""]
+        raise InvalidInputError(f"unknown variant(s) {unknown}; choose from {', '.join(FUSION_VARIANTS)}")
+    seeds = list(args.seeds)
     tasks = [t for t in (args.tasks or "").split(",") if t]
     store = Path(args.data) if args.data else out / "data"
     if args.benchmark == "metaworld":
         if not tasks:
-            raise SystemExit("--tasks is required for Meta-World")
+            raise InvalidInputError("--tasks is required for Meta-World")
         from patchalign.envs.metaworld.collect import CollectConfig, collect
 
         if not args.data:
@@ -297,7 +299,7 @@ def register(subparsers) -> None:
     from patchalign.configuration import FUSION_VARIANTS
 
     p.add_argument("--variants", default=",".join(FUSION_VARIANTS), help="comma-separated fusions (default: all)")
-    p.add_argument("--seeds", default="0")
+    p.add_argument("--seeds", type=natural_list, default=[0], help="comma-separated seeds (training and evaluation)")
     p.add_argument("--budget-minutes", type=float, default=0.0, help="training minutes per (variant, seed)")
     p.add_argument("--max-steps", type=int, help="training steps per (variant, seed)")
     p.add_argument("--preset", default="metaworld_cpu")

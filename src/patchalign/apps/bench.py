@@ -36,20 +36,11 @@ from pathlib import Path
 from typing import Callable
 
 
+from patchalign.apps.arguments import positive_int_list
 from patchalign.speed.inputs import NAMED_CONFIGS, PRECISIONS, bench_config
 from patchalign.speed.measure import WHATS, format_table, run_benchmarks, write_json_atomic
 
 DEFAULT_OUT = Path("benchmarks/results/speed.json")
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-    if not values or any(v < 1 for v in values):
-        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
-    return values
 
 
 def _choice_list(choices: tuple[str, ...]) -> Callable[[str], list[str]]:
@@ -95,14 +86,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per variant (median reported)")
     parser.add_argument("--warmup", type=int, default=1, help="untimed runs per variant first")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
-    parser.add_argument("--train-batches", type=_int_list, default=[8, 32])
+    parser.add_argument("--train-batches", type=positive_int_list, default=[8, 32])
     parser.add_argument("--precisions", type=_choice_list(PRECISIONS), default=list(PRECISIONS))
-    parser.add_argument("--steps", type=_int_list, default=[50, 25, 10, 5], help="DDIM step counts")
+    parser.add_argument("--steps", type=positive_int_list, default=[50, 25, 10, 5], help="DDIM step counts")
     parser.add_argument("--predict-batch", type=int, default=8, help="batch of the batched-prediction rows (1: none)")
     parser.add_argument("--recompute-repeats", type=int, default=3,
                         help="runs of the reuse_context=False chain (slow: it re-encodes at every step; 0: skip)")
-    parser.add_argument("--point-batches", type=_int_list, default=[1, 8])
-    parser.add_argument("--memory-batches", type=_int_list, default=[16, 160])
+    parser.add_argument("--point-batches", type=positive_int_list, default=[1, 8])
+    parser.add_argument("--memory-batches", type=positive_int_list, default=[16, 160])
     parser.add_argument("--force-memory", action="store_true",
                         help="run every memory batch even if it is predicted not to fit in available memory")
     parser.add_argument("--compile", action="store_true",

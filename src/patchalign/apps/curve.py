@@ -20,7 +20,9 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from patchalign.apps.arguments import natural_list
 from patchalign.atomic import write_json_atomic
+from patchalign.errors import InvalidInputError, read_json_input
 from patchalign.precision import PRECISION_CHOICES
 
 log = logging.getLogger(__name__)
@@ -35,7 +37,7 @@ def step_checkpoints(run_dir: Path, steps: list[int] | None) -> dict[int, Path]:
         return found
     missing = [s for s in steps if s not in found]
     if missing:
-        raise ValueError(f"{run_dir} has no complete checkpoint at step(s) {missing}; it has {sorted(found)}")
+        raise InvalidInputError(f"{run_dir} has no complete checkpoint at step(s) {missing}; it has {sorted(found)}")
     return {s: found[s] for s in steps}
 
 
@@ -59,16 +61,18 @@ def run_curve(args: argparse.Namespace) -> int:
 
     runs = [Path(r) for r in args.runs.split(",") if r]
     tasks = [t for t in args.tasks.split(",") if t]
-    seeds = [int(s) for s in str(args.seeds).split(",") if s != ""]
-    steps = [int(s) for s in args.steps.split(",")] if args.steps else None
+    seeds = list(args.seeds)
+    steps = args.steps
     out = Path(args.out)
     curve: dict[str, Any] = {"tasks": tasks, "seeds": seeds, "episodes": args.episodes,
                              "max_steps": args.max_steps, "runs": {}}
     if args.ceiling:
-        ceiling = json.loads(Path(args.ceiling).read_text())
+        ceiling = read_json_input(args.ceiling, "the --ceiling report")
+        if not isinstance(ceiling, dict) or not isinstance(ceiling.get("tasks"), dict):
+            raise InvalidInputError(f"the --ceiling report {args.ceiling} is not a 'patchalign eval' results.json")
         absent = [t for t in tasks if t not in ceiling["tasks"]]
         if absent:
-            raise SystemExit(f"the ceiling report {args.ceiling} has no {absent}")
+            raise InvalidInputError(f"the ceiling report {args.ceiling} has no {absent}")
         curve["ceiling"] = mean_success({"tasks": {t: ceiling["tasks"][t] for t in tasks}})
     for run_dir in runs:
         label = run_label(run_dir)
@@ -139,8 +143,9 @@ def register(subparsers) -> None:
     p.add_argument("--runs", required=True, help="comma-separated run folders")
     p.add_argument("--tasks", required=True, help="comma-separated Meta-World tasks")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task and seed")
-    p.add_argument("--seeds", default="0", help="comma-separated evaluation seeds")
-    p.add_argument("--steps", help="comma-separated checkpoint steps (default: every step checkpoint)")
+    p.add_argument("--seeds", type=natural_list, default=[0], help="comma-separated evaluation seeds")
+    p.add_argument("--steps", type=natural_list,
+                   help="comma-separated checkpoint steps (default: every step checkpoint)")
     p.add_argument("--max-steps", type=int, default=200, help="episode step limit")
     p.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
                    help="evaluation precision (default auto: bf16 where the device multiplies it natively, else fp32)")

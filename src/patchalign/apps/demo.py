@@ -29,6 +29,8 @@ import os
 import time
 from pathlib import Path
 
+from patchalign.errors import InvalidInputError
+
 log = logging.getLogger(__name__)
 
 PRESET = "metaworld_cpu"
@@ -151,6 +153,12 @@ def run_demo(args: argparse.Namespace) -> int:
     from patchalign.envs.metaworld.tasks import parse_task_list
 
     tasks = list(parse_task_list(args.tasks))
+    for name in ("budget_minutes", "demos", "episodes"):
+        if not getattr(args, name) > 0:
+            raise InvalidInputError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    for name in ("seed", "videos"):
+        if getattr(args, name) < 0:
+            raise InvalidInputError(f"--{name} must be >= 0, got {getattr(args, name)}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()

@@ -20,7 +20,9 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from patchalign.apps.arguments import natural_list
 from patchalign.envs.metaworld.evaluate import METAWORLD_EPISODES, evaluate_metaworld
+from patchalign.errors import InputNotFoundError, InvalidInputError
 from patchalign.envs.predictors import CheckpointPredictor
 from patchalign.precision import PRECISION_CHOICES
 from patchalign.train.checkpoint import policy_folder, train_config_of
@@ -32,7 +34,7 @@ def _oracle_train_config(args: argparse.Namespace) -> dict[str, Any]:
     from patchalign.train.config import TrainConfig, apply_overrides, load_preset
 
     if args.preset and args.config:
-        raise SystemExit("--oracle takes --preset or --config, not both")
+        raise InvalidInputError("--oracle takes --preset or --config, not both")
     if args.config:
         config = TrainConfig.load(args.config)
     else:
@@ -91,7 +93,7 @@ def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path, tasks: list[str
 
         store = cfg.get("data", {}).get("store")
         if not store or not Path(store).exists():
-            raise SystemExit(f"--initial-states store: the checkpoint's training store {store!r} is not here")
+            raise InputNotFoundError(f"--initial-states store: the checkpoint's training store {store!r} is not here")
         initial_states = initial_states_from_store(EpisodeStore.open(store), list(config.task_ids), config.trials_per_task)
     return evaluate_calvin(predictor, config, initial_states=initial_states, seeds=seeds, checkpoint=str(folder))
 
@@ -99,25 +101,25 @@ def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path, tasks: list[str
 def run_eval(args: argparse.Namespace) -> int:
     from patchalign.envs.report import write_report
 
-    seeds = [int(s) for s in str(args.seeds).split(",") if s != ""]
+    seeds = list(args.seeds)
     tasks = [t for t in (args.tasks or "").split(",") if t]
     if args.oracle:
         if args.checkpoint:
-            raise SystemExit("--oracle evaluates the expert's training target: give no --checkpoint")
+            raise InvalidInputError("--oracle evaluates the expert's training target: give no --checkpoint")
         if args.benchmark != "metaworld":
-            raise SystemExit("--oracle is available for --benchmark metaworld (it needs the scripted experts)")
+            raise InvalidInputError("--oracle is available for --benchmark metaworld (it needs the scripted experts)")
         folder = None
         out = Path(args.out or "eval_metaworld_oracle")
     else:
         if not args.checkpoint:
-            raise SystemExit("--checkpoint is required (or --oracle for the closed-loop ceiling)")
+            raise InvalidInputError("--checkpoint is required (or --oracle for the closed-loop ceiling)")
         folder = policy_folder(args.checkpoint, best=args.best)
         out = Path(args.out or (folder / f"eval_{args.benchmark}"))
     if args.benchmark == "metaworld":
         from patchalign.envs.metaworld.tasks import parse_task_list
 
         if not tasks:
-            raise SystemExit("--tasks is required for Meta-World (e.g. --tasks reach-v3,push-v3)")
+            raise InvalidInputError("--tasks is required for Meta-World (e.g. --tasks reach-v3,push-v3)")
         tasks = list(parse_task_list(args.tasks))
         results = evaluate_metaworld(
             folder, oracle_config=_oracle_train_config(args) if args.oracle else None, tasks=tasks,
@@ -166,7 +168,7 @@ def register(subparsers) -> None:
     p.add_argument("--episodes", type=int,
                    help=f"episodes per task and seed (default: the protocol's, Meta-World {METAWORLD_EPISODES}, "
                         "RLBench and CALVIN 25)")
-    p.add_argument("--seeds", default="0", help="comma-separated evaluation seeds, e.g. 0,1,2")
+    p.add_argument("--seeds", type=natural_list, default=[0], help="comma-separated evaluation seeds, e.g. 0,1,2")
     p.add_argument("--out", help="report folder (default: CKPT/eval_BENCHMARK)")
     p.add_argument("--workers", type=int, default=1, help="parallel rollout processes per task (Meta-World)")
     p.add_argument("--replan-every", type=int, help="env steps between predictions (default: horizon/2)")

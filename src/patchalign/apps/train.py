@@ -23,6 +23,8 @@ import logging
 import textwrap
 from pathlib import Path
 
+from patchalign.errors import InvalidInputError
+
 log = logging.getLogger(__name__)
 
 
@@ -54,12 +56,12 @@ def run_train(args: argparse.Namespace) -> int:
 
     if args.out is None:
         if args.resume is None:
-            raise SystemExit("--out DIR is required (it may only be omitted with --resume)")
+            raise InvalidInputError("--out DIR is required (it may only be omitted with --resume)")
         args.out = str(run_folder_of(args.resume))
     config = build_config(args)
     if config.data.store is None and args.resume is None:
         if (args.preset or "smoke") != "smoke" or args.config:
-            raise SystemExit("--data STORE is required (only the smoke preset makes its own synthetic store)")
+            raise InvalidInputError("--data STORE is required (only the smoke preset makes its own synthetic store)")
         from patchalign.data import make_synthetic_store
 
         store_path = Path(args.out) / "synthetic_store"
@@ -93,7 +95,7 @@ def run_cache(args: argparse.Namespace) -> int:
 
     config = build_config(args)
     if config.data.store is None:
-        raise SystemExit("--data STORE is required")
+        raise InvalidInputError("--data STORE is required")
     store = EpisodeStore.open(config.data.store, on_corrupt="skip" if config.data.skip_corrupt else "raise")
     # The same folder and storage dtype the trainer will look in with feature_cache=auto (or a folder).
     folder = args.out or (None if config.feature_cache in ("off", "auto") else config.feature_cache)

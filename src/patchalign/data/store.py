@@ -45,6 +45,7 @@ import zarr
 from zarr.codecs import BloscCodec
 
 from patchalign.data.episode import POSE_DIM, Episode, pcd_from_depth
+from patchalign.errors import InputExistsError, InputNotFoundError, InvalidInputError
 
 logger = logging.getLogger(__name__)
 
@@ -65,7 +66,7 @@ _ARRAY_CONFIG = {"write_empty_chunks": True}
 OnCorrupt = Literal["raise", "skip"]
 
 
-class CorruptEpisodeError(ValueError):
+class CorruptEpisodeError(InvalidInputError):
     """An episode folder in a store is damaged (missing array, bad metadata...)."""
 
 
@@ -321,13 +322,13 @@ class EpisodeStore:
         root = Path(path)
         if (root / STORE_FILE).exists():
             if not exist_ok:
-                raise FileExistsError(f"an episode store already exists at {root} (pass exist_ok=True to reuse it)")
+                raise InputExistsError(f"an episode store already exists at {root} (pass exist_ok=True to reuse it)")
             store = cls.open(root)
             if metadata:
                 store.update_metadata(**metadata)
             return store
         if root.exists() and any(root.iterdir()):
-            raise FileExistsError(
+            raise InputExistsError(
                 f"{root} exists, is not empty and has no {STORE_FILE}; refusing to turn it into a store"
             )
         _check_json(metadata or {}, "store metadata")
@@ -360,24 +361,24 @@ class EpisodeStore:
             raise ValueError(f"on_corrupt must be 'raise' or 'skip', got {on_corrupt!r}")
         root = Path(path)
         if not root.is_dir():
-            raise FileNotFoundError(
+            raise InputNotFoundError(
                 f"no episode store at {root}: the folder does not exist "
                 f"(expected {root}/{STORE_FILE} and {root}/{EPISODES_DIR}/)"
             )
         info_path = root / STORE_FILE
         if not info_path.is_file():
-            raise FileNotFoundError(
+            raise InputNotFoundError(
                 f"no episode store at {root}: {STORE_FILE} is missing (create one with EpisodeStore.create)"
             )
         try:
             info = json.loads(info_path.read_text())
         except (OSError, json.JSONDecodeError) as err:
-            raise ValueError(f"{info_path} is not valid JSON: {err}") from err
+            raise InvalidInputError(f"{info_path} is not valid JSON: {err}") from err
         if not isinstance(info, dict) or info.get("format") != STORE_FORMAT:
             found = info.get("format") if isinstance(info, dict) else info
-            raise ValueError(f"{info_path}: expected format {STORE_FORMAT!r}, got {found!r}")
+            raise InvalidInputError(f"{info_path}: expected format {STORE_FORMAT!r}, got {found!r}")
         if not isinstance(info.get("version"), int) or info["version"] > STORE_VERSION:
-            raise ValueError(
+            raise InvalidInputError(
                 f"{info_path}: store version {info.get('version')!r} is not supported "
                 f"(this patchalign reads <= {STORE_VERSION})"
             )

@@ -25,6 +25,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from patchalign.errors import InputNotFoundError, InvalidInputError, UnavailableError
+
 log = logging.getLogger(__name__)
 
 OPENAI_ARCH = "RN50-quickgelu"
@@ -79,7 +81,7 @@ def check_open_clip_version(version: str) -> None:
         return  # a development build: let the loaders themselves decide
     low, high = OPEN_CLIP_SUPPORTED
     if not low <= parts < high:
-        raise RuntimeError(
+        raise UnavailableError(
             f"open_clip_torch {version} is installed; patchalign's CLIP loader supports "
             f">={low[0]}.{low[1]},<{high[0]}. Install a supported release, e.g. "
             f"pip install 'open_clip_torch>={low[0]}.{low[1]},<{high[0]}'."
@@ -111,7 +113,7 @@ def _load_cached(weights: str, seed: int, random_init: str) -> nn.Module:
         try:
             model = open_clip.create_model(OPENAI_ARCH, pretrained="openai", require_pretrained=True)
         except Exception as exc:  # no network, no hub, or no cached file
-            raise RuntimeError(
+            raise UnavailableError(
                 f"could not load OpenAI's CLIP RN50 weights through open_clip ({exc.__class__.__name__}: "
                 f"{str(exc)[:200]}). {_HOW_TO_PASS_A_FILE}"
             ) from exc
@@ -119,7 +121,7 @@ def _load_cached(weights: str, seed: int, random_init: str) -> nn.Module:
 
     path = Path(os.path.expanduser(weights))
     if not path.is_file():
-        raise FileNotFoundError(
+        raise InputNotFoundError(
             f"CLIP weights file {str(path)!r} does not exist. Expected 'openai', 'random' or a path "
             f"to OpenAI's RN50.pt / an open_clip RN50 state dict."
         )
@@ -134,19 +136,19 @@ def _load_cached(weights: str, seed: int, random_init: str) -> nn.Module:
         if isinstance(state, dict) and "state_dict" in state:
             state = state["state_dict"]
     if not isinstance(state, dict):
-        raise ValueError(f"{path} does not hold a state dict (got {type(state).__name__})")
+        raise InvalidInputError(f"{path} does not hold a state dict (got {type(state).__name__})")
     state = {k.removeprefix("module."): v for k, v in state.items()}
     model = open_clip.create_model(OPENAI_ARCH, pretrained=None)
     try:
         missing, unexpected = model.load_state_dict(state, strict=False)
     except RuntimeError as exc:  # a key of the right name with the wrong shape
-        raise ValueError(
+        raise InvalidInputError(
             f"{path} does not fit open_clip {_open_clip_version()}'s {OPENAI_ARCH} model: "
             f"{str(exc)[:300]}"
         ) from exc
     vision_missing = [k for k in missing if k.startswith("visual.") and "attnpool" not in k]
     if vision_missing or not any(k.startswith("visual.") for k in state):
-        raise ValueError(
+        raise InvalidInputError(
             f"{path} is not a CLIP RN50 state dict for open_clip {_open_clip_version()}: missing "
             f"{vision_missing[:5]}... (unexpected keys: {list(unexpected)[:5]})"
         )
@@ -170,7 +172,7 @@ def _state_dict_from_torchscript(path: Path) -> dict[str, torch.Tensor]:
             warnings.filterwarnings("ignore", message=".*torch.jit.load.*is deprecated", category=FutureWarning)
             archive = torch.jit.load(str(path), map_location="cpu")
     except Exception as exc:
-        raise ValueError(
+        raise InvalidInputError(
             f"{path} looks like a TorchScript archive but torch {torch.__version__} cannot read "
             f"it ({exc.__class__.__name__}: {str(exc)[:200]})"
         ) from exc

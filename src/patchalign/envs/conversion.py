@@ -28,6 +28,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from patchalign.errors import InputExistsError, InvalidInputError, UserInputError
+
 if TYPE_CHECKING:
     from patchalign.data import EpisodeStore
 
@@ -35,7 +37,7 @@ __all__ = ["ConversionSummary", "UnsafePickleError", "open_output_store", "restr
 
 
 # ------------------------------------------------------------ safe unpickling
-class UnsafePickleError(pickle.UnpicklingError):
+class UnsafePickleError(UserInputError, pickle.UnpicklingError):
     """A pickle asked for a global outside the readers' allow-list."""
 
 
@@ -122,7 +124,8 @@ def restricted_loads(data: bytes, *, source: str, resolver: Resolver | None = No
     except UnsafePickleError:
         raise
     except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError) as err:
-        raise ValueError(f"{source}: not a readable pickle ({type(err).__name__}: {err}); is the file truncated?") from err
+        raise InvalidInputError(f"{source}: not a readable pickle ({type(err).__name__}: {err}); is the file "
+                                "truncated?") from err
 
 
 # ------------------------------------------------------- converter plumbing
@@ -157,11 +160,15 @@ def open_output_store(out_store: "str | os.PathLike | EpisodeStore", *, append: 
         metadata: merged into the store's ``store.json`` metadata.
     """
     from patchalign.data import EpisodeStore
+    from patchalign.data.store import STORE_FILE
 
     if isinstance(out_store, EpisodeStore):
         if metadata:
             out_store.update_metadata(**metadata)
         return out_store
+    if not append and (Path(out_store) / STORE_FILE).exists():
+        raise InputExistsError(f"{out_store} already holds an episode store; add to it with append=True "
+                               "(--append) or choose another output folder")
     return EpisodeStore.create(out_store, exist_ok=append, metadata=metadata)
 
 

@@ -13,6 +13,8 @@ from typing import Sequence
 
 import numpy as np
 
+from patchalign.errors import MissingExtraError
+
 
 def mp4_available() -> bool:
     """Whether MP4 can be written (imageio with its ffmpeg plugin)."""
@@ -51,7 +53,8 @@ def save_video(frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathLik
     if suffix not in (".gif", ".mp4"):
         raise ValueError(f"video path must end in .gif or .mp4, got {path.name!r}")
     if suffix == ".mp4" and not mp4_available():
-        raise ImportError("writing .mp4 needs imageio and imageio-ffmpeg (pip install imageio-ffmpeg); use .gif instead")
+        raise MissingExtraError("writing .mp4 needs imageio and imageio-ffmpeg (pip install imageio-ffmpeg); "
+                                "use .gif instead")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{suffix}")
     try:

@@ -32,6 +32,7 @@ from patchalign.atomic import atomic_write, write_json_atomic
 from patchalign.encoders.clip_weights import fingerprint, is_random, load_clip
 from patchalign.encoders.language import build_language_encoder
 from patchalign.encoders.vision import VisionEncoder
+from patchalign.errors import InputNotFoundError, InvalidInputError, read_json_input
 from patchalign.fusion import SceneFusion, SceneTokens, patch_positions
 from patchalign.geometry import matrix_to_rotation_6d, quaternion_to_matrix, rotation_6d_to_quaternion
 from patchalign.policy.batch import validate_batch
@@ -384,10 +385,11 @@ class PatchAlignPolicy(nn.Module):
         config_path, weights_path = directory / CONFIG_NAME, directory / WEIGHTS_NAME
         for path in (config_path, weights_path):
             if not path.is_file():
-                raise FileNotFoundError(f"{path} not found: not a saved PatchAlignPolicy directory")
-        meta = json.loads(config_path.read_text())
-        if meta.get("format") != FORMAT:
-            raise ValueError(f"{config_path} is not a {FORMAT} config (format={meta.get('format')!r})")
+                raise InputNotFoundError(f"{path} not found: not a saved PatchAlignPolicy directory")
+        meta = read_json_input(config_path, "the policy configuration")
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+            raise InvalidInputError(f"{config_path} is not a {FORMAT} config (format={found!r})")
         config = PolicyConfig.from_dict({**meta["config"], **overrides})
         policy = cls(config)
         state = load_file(str(weights_path), device=str(map_location))
@@ -402,7 +404,7 @@ class PatchAlignPolicy(nn.Module):
             state = {**policy._frozen_state(), **state}
         missing, unexpected = policy.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise ValueError(
+            raise InvalidInputError(
                 f"{weights_path} does not match the model built from its config: missing {missing[:8]}, "
                 f"unexpected {unexpected[:8]}"
             )

@@ -3,10 +3,10 @@ measurements time."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from patchalign.errors import InvalidInputError, read_json_input
 from patchalign.precision import PRECISIONS
 from patchalign.precision import autocast as precision_autocast
 
@@ -41,8 +41,10 @@ def bench_config(name: str) -> "PolicyConfig":
         return load_preset(preset).model.replace(backbone_weights="random")
     path = Path(name)
     if not path.is_file():
-        raise ValueError(f"--config must be one of {NAMED_CONFIGS} or a JSON file; {name!r} is neither")
-    data = json.loads(path.read_text())
+        raise InvalidInputError(f"--config must be one of {NAMED_CONFIGS} or a JSON file; {name!r} is neither")
+    data = read_json_input(path, "the --config file")
+    if not isinstance(data, dict):
+        raise InvalidInputError(f"the --config file {path} holds no PolicyConfig or TrainConfig object")
     if "model" in data and isinstance(data["model"], dict):
         data = data["model"]
     return PolicyConfig.from_dict({**data, "backbone_weights": "random"})

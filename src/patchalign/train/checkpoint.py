@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from patchalign.configuration import CONFIG_NAME, WEIGHTS_NAME
+from patchalign.errors import InputNotFoundError, InvalidInputError, read_json_input
 
 log = logging.getLogger(__name__)
 
@@ -135,7 +136,8 @@ def resolve_checkpoint(path: str | os.PathLike) -> Path:
     """A run folder (-> its ``checkpoints/last``) or a checkpoint folder -> the checkpoint folder."""
     path = Path(path)
     if path.name.startswith(".tmp-"):
-        raise ValueError(f"{path} is a checkpoint still being written (or abandoned mid-write), not a checkpoint")
+        raise InvalidInputError(f"{path} is a checkpoint still being written (or abandoned mid-write), not a "
+                                "checkpoint")
     if (path / STATE_NAME).is_file():
         return path.resolve()
     last = checkpoints_dir(path) / "last"
@@ -144,9 +146,9 @@ def resolve_checkpoint(path: str | os.PathLike) -> Path:
     steps = step_dirs(path)
     if steps:  # 'last' missing (killed between rename and pointer update): newest complete one
         return steps[-1]
-    raise FileNotFoundError(
+    raise InputNotFoundError(
         f"{path} is neither a checkpoint folder (with {STATE_NAME}) nor a run folder with "
-        f"checkpoints/last"
+        f"checkpoints/last{'' if path.exists() else ': it does not exist'}"
     )
 
 
@@ -169,7 +171,7 @@ def policy_folder(path: str | os.PathLike, *, best: bool = False) -> Path:
     """
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
+        raise InputNotFoundError(f"checkpoint {path} does not exist")
     if best:
         candidate = checkpoints_dir(path) / "best"
         if is_policy_folder(candidate):
@@ -185,8 +187,8 @@ def read_checkpoint_config(folder: str | os.PathLike) -> dict[str, Any]:
     for a training checkpoint ``train_config`` and ``step``."""
     path = Path(folder) / CONFIG_NAME
     if not path.is_file():
-        raise FileNotFoundError(f"{folder} has no {CONFIG_NAME}: not a saved policy or checkpoint")
-    return json.loads(path.read_text())
+        raise InputNotFoundError(f"{folder} has no {CONFIG_NAME}: not a saved policy or checkpoint")
+    return _json_object(path, "the policy configuration")
 
 
 def train_config_of(folder: str | os.PathLike) -> dict[str, Any]:
@@ -200,8 +202,15 @@ def run_train_config(run_dir: str | os.PathLike) -> dict[str, Any]:
     """The ``train_config.json`` a run folder starts with."""
     path = Path(run_dir) / RUN_CONFIG_NAME
     if not path.is_file():
-        raise FileNotFoundError(f"{run_dir} has no {RUN_CONFIG_NAME}: not a training run folder")
-    return json.loads(path.read_text())
+        raise InputNotFoundError(f"{run_dir} has no {RUN_CONFIG_NAME}: not a training run folder")
+    return _json_object(path, "the run configuration")
+
+
+def _json_object(path: Path, what: str) -> dict[str, Any]:
+    data = read_json_input(path, what)
+    if not isinstance(data, dict):
+        raise InvalidInputError(f"{what} {path} is not a JSON object")
+    return data
 
 
 def load_training_state(folder: Path, map_location: Any = "cpu") -> dict[str, Any]:

@@ -20,6 +20,7 @@ from typing import Any
 
 from patchalign.atomic import write_json_atomic
 from patchalign.configuration import COMMENT_KEY, RENAMED_FIELDS, PolicyConfig
+from patchalign.errors import InvalidInputError, read_json_input
 from patchalign.precision import validate_precision
 
 # Validation metrics where lower is better (what ``best_metric`` may name). The first four are
@@ -61,18 +62,19 @@ class DataConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in ("keypose", "trajectory"):
-            raise ValueError(f"data.mode must be 'keypose' or 'trajectory', got {self.mode!r}")
+            raise InvalidInputError(f"data.mode must be 'keypose' or 'trajectory', got {self.mode!r}")
         if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"data.val_fraction must be in [0, 1), got {self.val_fraction}")
+            raise InvalidInputError(f"data.val_fraction must be in [0, 1), got {self.val_fraction}")
         self.rescale_range = tuple(float(v) for v in self.rescale_range)
         if len(self.rescale_range) != 2 or not 0 < self.rescale_range[0] <= self.rescale_range[1]:
-            raise ValueError(f"data.rescale_range must be (low, high) with 0 < low <= high, got {self.rescale_range}")
+            raise InvalidInputError("data.rescale_range must be (low, high) with 0 < low <= high, got "
+                                    f"{self.rescale_range}")
         if self.num_workers < 0:
-            raise ValueError("data.num_workers must be >= 0")
+            raise InvalidInputError("data.num_workers must be >= 0")
         self.augment_translate = tuple(float(v) for v in self.augment_translate)
         if len(self.augment_translate) != 3 or not all(0.0 <= v < float("inf") for v in self.augment_translate):
-            raise ValueError("data.augment_translate must be three finite half-widths >= 0 (x, y, z metres), "
-                             f"got {list(self.augment_translate)}")
+            raise InvalidInputError("data.augment_translate must be three finite half-widths >= 0 (x, y, z metres), "
+                                    f"got {list(self.augment_translate)}")
 
 
 @dataclass
@@ -106,21 +108,21 @@ class OptimConfig:
 
     def __post_init__(self) -> None:
         if self.optimizer not in ("adam", "adamw"):
-            raise ValueError(f"optim.optimizer must be 'adam' or 'adamw', got {self.optimizer!r}")
+            raise InvalidInputError(f"optim.optimizer must be 'adam' or 'adamw', got {self.optimizer!r}")
         if not self.lr > 0:
-            raise ValueError(f"optim.lr must be > 0, got {self.lr}")
+            raise InvalidInputError(f"optim.lr must be > 0, got {self.lr}")
         if self.batch_size < 1 or self.grad_accumulation < 1:
-            raise ValueError("optim.batch_size and optim.grad_accumulation must be >= 1")
+            raise InvalidInputError("optim.batch_size and optim.grad_accumulation must be >= 1")
         if self.schedule not in ("constant", "cosine"):
-            raise ValueError(f"optim.schedule must be 'constant' or 'cosine', got {self.schedule!r}")
+            raise InvalidInputError(f"optim.schedule must be 'constant' or 'cosine', got {self.schedule!r}")
         if self.warmup_steps < 0 or self.grad_clip < 0 or self.weight_decay < 0:
-            raise ValueError("optim.warmup_steps, grad_clip and weight_decay must be >= 0")
+            raise InvalidInputError("optim.warmup_steps, grad_clip and weight_decay must be >= 0")
         if not 0.0 < self.ema_decay < 1.0:
-            raise ValueError(f"optim.ema_decay must be in (0, 1), got {self.ema_decay}")
+            raise InvalidInputError(f"optim.ema_decay must be in (0, 1), got {self.ema_decay}")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
-            raise ValueError(f"optim.min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
+            raise InvalidInputError(f"optim.min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
         if not isinstance(self.ema_warmup, bool):
-            raise ValueError(f"optim.ema_warmup must be true or false, got {self.ema_warmup!r}")
+            raise InvalidInputError(f"optim.ema_warmup must be true or false, got {self.ema_warmup!r}")
         self.betas = tuple(float(b) for b in self.betas)
 
 
@@ -194,43 +196,46 @@ class TrainConfig:
         if isinstance(self.optim, dict):
             self.optim = OptimConfig(**self.optim)
         if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+            raise InvalidInputError(f"max_steps must be >= 1, got {self.max_steps}")
         validate_precision(self.precision)
         for name in ("log_every", "val_every", "checkpoint_every", "keep_last"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1")
+                raise InvalidInputError(f"{name} must be >= 1")
         if self.feature_cache_dtype not in ("float32", "float16"):
-            raise ValueError(f"feature_cache_dtype must be 'float32' or 'float16', got {self.feature_cache_dtype!r}")
+            raise InvalidInputError("feature_cache_dtype must be 'float32' or 'float16', got "
+                                    f"{self.feature_cache_dtype!r}")
         if self.num_threads < 0:
-            raise ValueError(f"num_threads must be >= 0 (0 = torch's default), got {self.num_threads}")
+            raise InvalidInputError(f"num_threads must be >= 0 (0 = torch's default), got {self.num_threads}")
         if self.schedule_horizon not in SCHEDULE_HORIZONS:
-            raise ValueError(f"schedule_horizon must be one of {SCHEDULE_HORIZONS}, got {self.schedule_horizon!r}")
+            raise InvalidInputError(f"schedule_horizon must be one of {SCHEDULE_HORIZONS}, got "
+                                    f"{self.schedule_horizon!r}")
         if self.schedule_horizon == "budget" and self.time_budget_minutes <= 0:
-            raise ValueError("schedule_horizon='budget' needs time_budget_minutes > 0 (the budget it plans for)")
+            raise InvalidInputError("schedule_horizon='budget' needs time_budget_minutes > 0 (the budget it plans for)")
         if self.schedule_peers and self.schedule_horizon != "budget":
-            raise ValueError("schedule_peers shares budget plans: it needs schedule_horizon='budget'")
+            raise InvalidInputError("schedule_peers shares budget plans: it needs schedule_horizon='budget'")
         if self.time_budget_minutes < 0 or self.val_batches < 0:
-            raise ValueError("time_budget_minutes and val_batches must be >= 0")
+            raise InvalidInputError("time_budget_minutes and val_batches must be >= 0")
         if self.data.mode == "keypose" and self.model.horizon != 1:
-            raise ValueError(f"keypose mode predicts one pose: model.horizon must be 1, got {self.model.horizon}")
+            raise InvalidInputError("keypose mode predicts one pose: model.horizon must be 1, got "
+                                    f"{self.model.horizon}")
         if self.best_metric not in LOSS_METRICS + ACTION_METRICS:
-            raise ValueError(
+            raise InvalidInputError(
                 f"best_metric {self.best_metric!r} is not a lower-is-better validation metric; "
                 f"choose one of {', '.join(LOSS_METRICS + ACTION_METRICS)}"
             )
         if self.best_metric in ACTION_METRICS and not self.val_sample_actions:
-            raise ValueError(f"best_metric {self.best_metric!r} needs val_sample_actions=true "
-                             f"(or pick a loss metric: {', '.join(LOSS_METRICS)})")
+            raise InvalidInputError(f"best_metric {self.best_metric!r} needs val_sample_actions=true "
+                                    f"(or pick a loss metric: {', '.join(LOSS_METRICS)})")
         if self.feature_cache != "off" and self.data.augment_rescale:
-            raise ValueError(
+            raise InvalidInputError(
                 "feature_cache needs data.augment_rescale=false: cached CLIP features are of the "
                 "un-augmented images"
             )
         if self.region_cache != "off" and self.data.augment_rescale:
-            raise ValueError("region_cache needs data.augment_rescale=false: cached regions are of the "
-                             "un-augmented point clouds")
+            raise InvalidInputError("region_cache needs data.augment_rescale=false: cached regions are of the "
+                                    "un-augmented point clouds")
         if self.region_cache_draws < 1:
-            raise ValueError(f"region_cache_draws must be >= 1, got {self.region_cache_draws}")
+            raise InvalidInputError(f"region_cache_draws must be >= 1, got {self.region_cache_draws}")
 
     # --- serialisation -----------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -244,16 +249,19 @@ class TrainConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
-            raise ValueError(f"unknown TrainConfig field(s): {unknown}")
+            raise InvalidInputError(f"unknown TrainConfig field(s): {unknown}")
         sections = {"model": PolicyConfig, "data": DataConfig, "optim": OptimConfig}
         for name, section_cls in sections.items():
+            if name in data and not isinstance(data[name], (dict, section_cls)):
+                raise InvalidInputError(f"TrainConfig.{name} must be a JSON object of {section_cls.__name__} "
+                                        f"fields, got {data[name]!r}")
             if name in data and isinstance(data[name], dict):
                 fields = {f.name for f in dataclasses.fields(section_cls)}
                 if name == "model":
                     fields |= set(RENAMED_FIELDS)  # PolicyConfig.from_dict maps them
                 bad = sorted(set(data[name]) - fields)
                 if bad:
-                    raise ValueError(f"unknown {name} field(s): {bad}")
+                    raise InvalidInputError(f"unknown {name} field(s): {bad}")
                 data[name] = section_cls(**data[name]) if name != "model" else PolicyConfig.from_dict(data[name])
         return cls(**data)
 
@@ -265,14 +273,33 @@ class TrainConfig:
     def from_json(cls, text: str) -> "TrainConfig":
         """A configuration from JSON text (a saved config or a preset; a preset's ``_comment`` is
         dropped)."""
-        data = json.loads(text)
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise InvalidInputError(f"a TrainConfig must be JSON: {err}") from err
+        return cls._from_document(data)
+
+    @classmethod
+    def _from_document(cls, data: Any) -> "TrainConfig":
+        if not isinstance(data, dict):
+            raise InvalidInputError(f"a TrainConfig is a JSON object, got {type(data).__name__}")
+        data = dict(data)
         data.pop(COMMENT_KEY, None)
         return cls.from_dict(data)
 
     @classmethod
     def load(cls, path: str | Path) -> "TrainConfig":
-        """The configuration in a JSON file (:meth:`save`'s, or a preset-like file)."""
-        return cls.from_json(Path(path).read_text())
+        """The configuration in a JSON file (:meth:`save`'s, or a preset-like file).
+
+        Raises:
+            InputNotFoundError: no such file; InvalidInputError: not JSON, or not a valid config
+            (the message names the file).
+        """
+        data = read_json_input(path, "the config file")
+        try:
+            return cls._from_document(data)
+        except InvalidInputError as err:
+            raise InvalidInputError(f"the config file {path}: {err}") from err
 
 
 # --- presets --------------------------------------------------------------------------------
@@ -285,7 +312,7 @@ def load_preset(name: str) -> TrainConfig:
     """The preset ``name`` (``patchalign/configs/<name>.json``) as a validated TrainConfig."""
     names = preset_names()
     if name not in names:
-        raise ValueError(f"unknown preset {name!r}; available: {', '.join(names)}")
+        raise InvalidInputError(f"unknown preset {name!r}; available: {', '.join(names)}")
     return TrainConfig.from_json((resources.files("patchalign") / "configs" / f"{name}.json").read_text())
 
 
@@ -324,7 +351,7 @@ def _parse_value(key: str, raw: str, current: Any, hint: Any) -> Any:
     if not _matches(value, hint):
         shown = getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
         example = ' (a JSON list, e.g. \'["front"]\')' if "list" in str(hint) or "tuple" in str(hint) else ""
-        raise ValueError(f"override {key}={raw!r}: expected {shown}{example}, got {type(value).__name__}")
+        raise InvalidInputError(f"override {key}={raw!r}: expected {shown}{example}, got {type(value).__name__}")
     if isinstance(current, float) and isinstance(value, int):
         value = float(value)
     elif isinstance(current, tuple) and isinstance(value, list):
@@ -337,20 +364,20 @@ def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
     data = config.to_dict()
     for item in overrides:
         if "=" not in item:
-            raise ValueError(f"override {item!r} must look like section.field=value")
+            raise InvalidInputError(f"override {item!r} must look like section.field=value")
         key, raw = item.split("=", 1)
         parts = key.strip().split(".")
         target, cls = data, TrainConfig
         for part in parts[:-1]:
             if part not in ("model", "data", "optim") or not isinstance(target.get(part), dict):
-                raise ValueError(f"unknown config section {part!r} in {key!r} (sections: model, data, optim)")
+                raise InvalidInputError(f"unknown config section {part!r} in {key!r} (sections: model, data, optim)")
             target = target[part]
             cls = {"model": PolicyConfig, "data": DataConfig, "optim": OptimConfig}[part]
         name = parts[-1]
         hints = typing.get_type_hints(cls)
         if name not in hints or name not in target:
             fields = sorted(f.name for f in dataclasses.fields(cls))
-            raise ValueError(f"unknown field {key!r}; {cls.__name__} has: {', '.join(fields)}")
+            raise InvalidInputError(f"unknown field {key!r}; {cls.__name__} has: {', '.join(fields)}")
         target[name] = _parse_value(key, raw.strip(), target[name], hints[name])
     return TrainConfig.from_dict(data)
 

@@ -18,6 +18,7 @@ import json
 from pathlib import Path
 
 from patchalign.atomic import write_json_atomic
+from patchalign.errors import InvalidInputError
 
 
 def plan_path(folder: Path, run_dir: Path) -> Path:
@@ -44,8 +45,8 @@ def published_plans(folder: Path) -> dict[str, int]:
             record = json.loads(path.read_text())
             plans[str(record["run"])] = int(record["schedule_end"])
         except (ValueError, KeyError, TypeError) as err:
-            raise ValueError(f"{path} is not a schedule plan (a JSON object with 'run' and 'schedule_end'): "
-                             f"{err}; schedule_peers must be a folder used only for these plans") from None
+            raise InvalidInputError(f"{path} is not a schedule plan (a JSON object with 'run' and 'schedule_end'): "
+                                    f"{err}; schedule_peers must be a folder used only for these plans") from None
     return plans
 
 

@@ -53,6 +53,7 @@ from patchalign.data import EpisodeDataset, EpisodeStore, EpochSampler, collate_
 from patchalign.train.feature_cache import sampler_config_for
 from patchalign.data.augment import rescale_rgb_pcd, translate_poses, translation_offsets
 from patchalign.configuration import WEIGHTS_NAME
+from patchalign.errors import InvalidInputError, UnavailableError
 from patchalign.locks import LockHeld, exclusive_lock
 from patchalign.policy.modeling import PatchAlignPolicy
 from patchalign.host_memory import retain_freed_memory
@@ -197,7 +198,7 @@ class Trainer:
             config = _config_for_resume(config, self.resume_from)
         self.config = config
         if not config.data.store:
-            raise ValueError("data.store is not set: pass --data STORE")
+            raise InvalidInputError("data.store is not set: pass --data STORE")
         self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -233,16 +234,16 @@ class Trainer:
             log.warning("skipping %d corrupt episode(s): %s", len(self.store.skipped),
                         [str(s) for s in self.store.skipped])
         if len(self.store) == 0:
-            raise ValueError(f"store {cfg.data.store} holds no episodes")
+            raise InvalidInputError(f"store {cfg.data.store} holds no episodes")
         train_ids, val_ids = split_episodes(self.store, cfg.data.val_fraction, cfg.data.split_seed)
         sampler_cfg = sampler_config_for(cfg)
         self.train_set = EpisodeDataset(self.store, sampler_cfg, train_ids)
         self.val_set = EpisodeDataset(self.store, sampler_cfg, val_ids) if val_ids else None
         if len(self.train_set) == 0:
-            raise ValueError("the training split has no samples")
+            raise InvalidInputError("the training split has no samples")
         ncam = self.train_set[0]["rgb"].shape[0]
         if ncam != cfg.model.num_cameras:
-            raise ValueError(
+            raise InvalidInputError(
                 f"the data gives {ncam} camera(s) per sample but model.num_cameras={cfg.model.num_cameras}; "
                 f"set data.cameras or model.num_cameras"
             )
@@ -431,8 +432,8 @@ class Trainer:
             with exclusive_lock(self.out_dir / RUN_LOCK_NAME, blocking=False, holder=holder):
                 return self._fit()
         except LockHeld as held:
-            raise RuntimeError(f"another process is training into {self.out_dir} ({held}); wait for it to "
-                               f"finish or train into another folder") from None
+            raise UnavailableError(f"another process is training into {self.out_dir} ({held}); wait for it to "
+                                   f"finish or train into another folder") from None
 
     def _fit(self) -> dict[str, Any]:
         cfg = self.config
@@ -665,7 +666,8 @@ class Trainer:
         missing, unexpected = self.policy.load_state_dict(weights, strict=False)
         missing = [k for k in missing if not k.startswith(("vision.backbone.", "language."))]
         if missing or unexpected:
-            raise ValueError(f"checkpoint {folder} does not fit the model: missing {missing[:8]}, unexpected {unexpected[:8]}")
+            raise InvalidInputError(f"checkpoint {folder} does not fit the model: missing {missing[:8]}, unexpected "
+                                    f"{unexpected[:8]}")
         state = ckpt.load_training_state(folder, map_location=self.device)
         if state.get("raw_weights") is not None:  # an EMA run: the optimiser's weights
             self.policy.load_state_dict(state["raw_weights"], strict=False)
@@ -754,7 +756,7 @@ def _config_for_resume(config: TrainConfig, folder: Path) -> TrainConfig:
     differing = config_differences(saved, config)
     if differing:
         lines = "; ".join(f"{k}: checkpoint {v[0]!r} vs given {v[1]!r}" for k, v in sorted(differing.items()))
-        raise ValueError(
+        raise InvalidInputError(
             f"the configuration does not match checkpoint {folder}: {lines}. Resume with the "
             f"checkpoint's settings (only {', '.join(RESUME_RUN_FIELDS)} and data.{{"
             f"{', '.join(RESUME_DATA_FIELDS)}}} may change), or start a new run"

@@ -39,6 +39,7 @@ if TYPE_CHECKING:  # heavy imports stay inside the functions that need them
 
 from patchalign.apps.viz.figures import VizResult, render_figures
 from patchalign.apps.viz.inputs import _check_index, frame_cameras, fresh_default_config, load_frame, load_policy
+from patchalign.errors import InvalidInputError
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +90,7 @@ def _check_in_workspace(pcd: torch.Tensor, cfg: PolicyConfig) -> None:
     xyz = pcd.permute(0, 1, 3, 4, 2)
     inside = (torch.isfinite(xyz).all(-1) & (xyz >= lo).all(-1) & (xyz <= hi).all(-1)).float().mean().item()
     if inside == 0.0:
-        raise ValueError(
+        raise InvalidInputError(
             f"no point of this frame lies inside the policy's workspace {cfg.workspace_lower}..{cfg.workspace_upper}; "
             "use a checkpoint/preset made for this store, or neither (a fresh policy fitted to the frame)"
         )

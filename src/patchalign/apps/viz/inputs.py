@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from patchalign.errors import IndexOutOfRangeError, InvalidInputError
+
 if TYPE_CHECKING:  # heavy imports stay inside the functions that need them
     from patchalign.data import EpisodeStore
     from patchalign.policy import PatchAlignPolicy, PolicyConfig
@@ -44,9 +46,9 @@ def _check_index(value: int, count: int, what: str, where: str) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{what} must be an int, got {type(value).__name__}")
     if count == 0:
-        raise IndexError(f"{where} has no {what}s")
+        raise IndexOutOfRangeError(f"{where} has no {what}s")
     if not 0 <= value < count:
-        raise IndexError(f"{what} {value} out of range: {where} has {count} {what}s (valid: 0..{count - 1})")
+        raise IndexOutOfRangeError(f"{what} {value} out of range: {where} has {count} {what}s (valid: 0..{count - 1})")
 
 
 def frame_cameras(
@@ -64,15 +66,15 @@ def frame_cameras(
     stored = list(stored)
     for name in [camera, *(trained or [])]:
         if name is not None and name not in stored:
-            raise ValueError(f"camera {name!r} is not in this episode; available: {stored}")
+            raise InvalidInputError(f"camera {name!r} is not in this episode; available: {stored}")
     if num_cameras == 1:
         cams = [camera or (trained[0] if trained else stored[0])]
     else:
         cams = list(trained) if trained else stored
         if len(cams) != num_cameras:
-            raise ValueError(f"the policy takes {num_cameras} cameras, the episode offers {cams}")
+            raise InvalidInputError(f"the policy takes {num_cameras} cameras, the episode offers {cams}")
     if camera is not None and camera not in cams:
-        raise ValueError(f"camera {camera!r} is not one of the policy's cameras {cams}")
+        raise InvalidInputError(f"camera {camera!r} is not one of the policy's cameras {cams}")
     return cams, cams.index(camera) if camera is not None else 0
 
 
@@ -154,7 +156,7 @@ def load_policy(
     from patchalign.policy import PatchAlignPolicy
 
     if checkpoint is not None and preset is not None:
-        raise ValueError("give --checkpoint or --preset, not both")
+        raise InvalidInputError("give --checkpoint or --preset, not both")
     if checkpoint is not None:
         from patchalign.train.checkpoint import policy_folder, read_checkpoint_config
 
@@ -199,7 +201,7 @@ def fresh_default_config(pcd: np.ndarray, gripper_xyz: np.ndarray, image_hw: tup
     margin = 0.05 * np.maximum(upper - lower, 0.1)
     side = min(image_hw) // 8 * 8
     if side < 8:
-        raise ValueError(f"image of {image_hw} pixels is too small for 8×8 patches")
+        raise InvalidInputError(f"image of {image_hw} pixels is too small for 8×8 patches")
     return PolicyConfig(
         backbone_weights="random", image_size=side, num_cameras=1,
         workspace_lower=tuple((lower - margin).tolist()), workspace_upper=tuple((upper + margin).tolist()),

@@ -60,6 +60,7 @@ from patchalign.envs.calvin.format import (
     robot_obs_to_pose,
 )
 from patchalign.envs.runner import StepOutcome, run_closed_loop
+from patchalign.errors import InputNotFoundError, InvalidInputError, MissingExtraError
 from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
 if TYPE_CHECKING:
@@ -89,17 +90,16 @@ __all__ = [
     "write_split_config",
 ]
 
-CALVIN_INSTALL = """\
-CALVIN evaluation needs calvin_env (PyBullet) and, for the official initial states and
-instructions, calvin_models (calvin_agent). docs/calvin.md gives the install that works on a
-CPU-only machine, and the data set split whose .hydra/merged_config.yaml builds the environment
-(--dataset-dir, e.g. task_D_D/validation). Rendering runs headless through PyBullet's EGL."""
+# One line: the command line prints a missing simulator as one error line.
+CALVIN_INSTALL = ("CALVIN evaluation needs calvin_env (PyBullet) and, for CALVIN's own initial states and "
+                  "instructions, calvin_models (calvin_agent), neither of them on PyPI: docs/calvin.md gives "
+                  "the install that works on a CPU-only machine and the split folder --dataset-dir needs")
 
 # The length of CALVIN's evaluation sequences (get_sequences).
 CHAIN_LENGTH = 5
 
 
-class CalvinNotInstalledError(ImportError):
+class CalvinNotInstalledError(MissingExtraError):
     """calvin_env / calvin_agent / hydra are not importable."""
 
 
@@ -132,7 +132,8 @@ def _checked_instructions(instructions: Any) -> dict[str, str]:
     out: dict[str, str] = {}
     for task, text in instructions.items():
         if task not in CALVIN_TASKS:
-            raise ValueError(f"CalvinEvalConfig.instructions: {task!r} is not a CALVIN task id (known: {list(CALVIN_TASKS)})")
+            raise InvalidInputError(f"CalvinEvalConfig.instructions: {task!r} is not a CALVIN task id (known: "
+                                    f"{list(CALVIN_TASKS)})")
         if not isinstance(text, str):
             raise TypeError(
                 f"CalvinEvalConfig.instructions[{task!r}] must be one instruction string, got "
@@ -140,7 +141,7 @@ def _checked_instructions(instructions: Any) -> dict[str, str]:
                 "(instructions_of_store_tasks) or an annotation file's lists: pick one, e.g. "
                 "with load_instructions / first_instructions")
         if not text.strip():
-            raise ValueError(f"CalvinEvalConfig.instructions[{task!r}] is empty")
+            raise InvalidInputError(f"CalvinEvalConfig.instructions[{task!r}] is empty")
         out[task] = text
     return out
 
@@ -182,21 +183,23 @@ class CalvinEvalConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.tasks, str):
-            raise ValueError(f"CalvinEvalConfig.tasks must be a list, got the string {self.tasks!r}")
+            raise InvalidInputError(f"CalvinEvalConfig.tasks must be a list, got the string {self.tasks!r}")
         self.tasks = tuple(self.tasks)
         if not self.tasks:
-            raise ValueError("CalvinEvalConfig.tasks is empty")
+            raise InvalidInputError("CalvinEvalConfig.tasks is empty")
         resolve_tasks(self.tasks)  # unknown names fail here, listing the known ones
         for name in ("trials_per_task", "max_steps", "nhist"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"CalvinEvalConfig.{name} must be an int >= 1, got {value!r}")
+                raise InvalidInputError(f"CalvinEvalConfig.{name} must be an int >= 1, got {value!r}")
         if self.execute_steps is not None and (not isinstance(self.execute_steps, int) or self.execute_steps < 1):
-            raise ValueError(f"CalvinEvalConfig.execute_steps must be None or an int >= 1, got {self.execute_steps!r}")
+            raise InvalidInputError("CalvinEvalConfig.execute_steps must be None or an int >= 1, got "
+                                    f"{self.execute_steps!r}")
         if not 0.0 < self.gripper_threshold < 1.0:
-            raise ValueError(f"CalvinEvalConfig.gripper_threshold must be in (0, 1), got {self.gripper_threshold}")
+            raise InvalidInputError("CalvinEvalConfig.gripper_threshold must be in (0, 1), got "
+                                    f"{self.gripper_threshold}")
         if not isinstance(self.static_camera, str) or not self.static_camera:
-            raise ValueError(f"CalvinEvalConfig.static_camera must be a camera name, got {self.static_camera!r}")
+            raise InvalidInputError(f"CalvinEvalConfig.static_camera must be a camera name, got {self.static_camera!r}")
         self.instructions = _checked_instructions(self.instructions)
 
     @property
@@ -208,7 +211,7 @@ class CalvinEvalConfig:
         """Raise naming every task of ``tasks`` without an instruction."""
         missing = sorted({t for t in tasks if t not in self.instructions})
         if missing:
-            raise ValueError(
+            raise InvalidInputError(
                 f"CalvinEvalConfig.instructions has no instruction for {missing}: give them with "
                 "`patchalign eval --instructions FILE` (JSON {task: text}, or CALVIN's "
                 "new_playtable_validation.yaml), from the training store, or install calvin_models, "
@@ -225,7 +228,8 @@ def first_instructions(per_task: Mapping[str, Any]) -> dict[str, str]:
         elif isinstance(value, Sequence) and value and all(isinstance(v, str) for v in value):
             out[str(task)] = value[0]
         else:
-            raise ValueError(f"instructions for {task!r}: expected a string or a non-empty list of strings, got {value!r}")
+            raise InvalidInputError(f"instructions for {task!r}: expected a string or a non-empty list of strings, got "
+                                    f"{value!r}")
     return out
 
 
@@ -236,21 +240,21 @@ def load_instructions(path: str | os.PathLike) -> dict[str, str]:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"instructions file {path} does not exist")
+        raise InputNotFoundError(f"instructions file {path} does not exist")
     text = path.read_text()
     if path.suffix.lower() in (".yaml", ".yml"):
         try:
             import yaml
         except ImportError as err:
-            raise ValueError(f"{path}: reading YAML needs PyYAML (pip install pyyaml)") from err
+            raise InvalidInputError(f"{path}: reading YAML needs PyYAML (pip install pyyaml)") from err
         data = yaml.safe_load(text)
     else:
         try:
             data = json.loads(text)
         except json.JSONDecodeError as err:
-            raise ValueError(f"{path}: not JSON ({err}); YAML files need a .yaml suffix") from err
+            raise InvalidInputError(f"{path}: not JSON ({err}); YAML files need a .yaml suffix") from err
     if not isinstance(data, Mapping):
-        raise ValueError(f"{path}: expected a mapping of CALVIN task ids to instructions")
+        raise InvalidInputError(f"{path}: expected a mapping of CALVIN task ids to instructions")
     return _checked_instructions(first_instructions(data))
 
 
@@ -449,7 +453,7 @@ def evaluate_calvin(
         initial_states = initial_states_from_calvin(list(task_ids), config.trials_per_task)
     empty = [t for t in task_ids if not initial_states.get(t)]
     if empty:
-        raise ValueError(f"no initial states for CALVIN tasks {empty}")
+        raise InvalidInputError(f"no initial states for CALVIN tasks {empty}")
     config.require_instructions([s for t in task_ids for state in initial_states[t] for s in state.setup])
     env, oracle = _build(config, env_factory, oracle_factory)
     tasks: dict[str, dict[str, Any]] = {
@@ -510,7 +514,7 @@ def evaluate_calvin_chains(
         validate_dataset_dir(config.dataset_dir)
     if sequences is None:
         if not isinstance(num_sequences, int) or num_sequences < 1:
-            raise ValueError(f"num_sequences must be an int >= 1, got {num_sequences!r}")
+            raise InvalidInputError(f"num_sequences must be an int >= 1, got {num_sequences!r}")
         sequences = [(_state_of(cond), seq) for cond, seq in calvin_sequences(num_sequences)]
     if not sequences:
         raise ValueError("evaluate_calvin_chains: no sequences")
@@ -562,11 +566,12 @@ def initial_states_from_store(store: "EpisodeStore", tasks: Sequence[str], per_t
             continue
         extra = meta.meta
         if "initial_robot_obs" not in extra or "initial_scene_obs" not in extra:
-            raise ValueError(f"episode {i} of {store.path} has no initial_robot_obs/initial_scene_obs (not a CALVIN conversion?)")
+            raise InvalidInputError(f"episode {i} of {store.path} has no initial_robot_obs/initial_scene_obs (not a "
+                                    "CALVIN conversion?)")
         bucket.append(InitialState(np.asarray(extra["initial_robot_obs"]), np.asarray(extra["initial_scene_obs"])))
     empty = [t for t, states in out.items() if not states]
     if empty:
-        raise ValueError(f"{store.path} has no CALVIN demos of {empty}")
+        raise InvalidInputError(f"{store.path} has no CALVIN demos of {empty}")
     return out
 
 
@@ -591,7 +596,7 @@ def _calvin_evaluation_module() -> tuple[Callable, Callable]:
     except ImportError as err:
         raise CalvinNotInstalledError(
             f"cannot import calvin_agent ({err}); pass initial_states= (e.g. initial_states_from_store, "
-            f"`--initial-states store`) or install calvin_models.\n{CALVIN_INSTALL}") from err
+            f"`--initial-states store`) or install calvin_models; {CALVIN_INSTALL}") from err
     try:
         return load()
     except ImportError as first:
@@ -609,7 +614,7 @@ def _calvin_evaluation_module() -> tuple[Callable, Callable]:
             return load()
         except ImportError as err:
             raise CalvinNotInstalledError(f"cannot import calvin_agent.evaluation ({first}; with the model modules "
-                                          f"stubbed: {err}).\n{CALVIN_INSTALL}") from err
+                                          f"stubbed: {err}); {CALVIN_INSTALL}") from err
         finally:
             for name in added:
                 sys.modules.pop(name, None)
@@ -678,7 +683,7 @@ def initial_states_from_calvin(
     for task in ids:
         candidates = [(list(seq).index(task), cond, tuple(seq)) for cond, seq in sequences if task in seq]
         if not candidates:
-            raise ValueError(
+            raise InvalidInputError(
                 f"none of CALVIN's {len(sequences)} evaluation sequences contains {task!r}; evaluate it from "
                 "the starting states of its training demos instead (initial_states_from_store, "
                 "`patchalign eval --initial-states store`)")
@@ -696,14 +701,14 @@ def initial_states_from_calvin(
 def validate_dataset_dir(dataset_dir: str | os.PathLike | None) -> Path:
     """The split folder whose ``.hydra/merged_config.yaml`` builds the env, checked to exist."""
     if dataset_dir is None:
-        raise ValueError("the real CALVIN env needs the data set split (--dataset-dir / CalvinEvalConfig.dataset_dir) "
-                         "whose .hydra/merged_config.yaml builds it, e.g. task_D_D/validation; docs/calvin.md "
-                         "shows how to make one without the data set")
+        raise InvalidInputError("the real CALVIN env needs the data set split (--dataset-dir / "
+                                "CalvinEvalConfig.dataset_dir) whose .hydra/merged_config.yaml builds it, e.g. "
+                                "task_D_D/validation; docs/calvin.md shows how to make one without the data set")
     path = Path(dataset_dir)
     config = path / ".hydra" / "merged_config.yaml"
     if not config.is_file():
-        raise FileNotFoundError(f"CALVIN dataset dir {path}: no {config.relative_to(path)} "
-                                f"({'the folder does not exist' if not path.is_dir() else 'not a CALVIN split'})")
+        raise InputNotFoundError(f"CALVIN dataset dir {path}: no {config.relative_to(path)} "
+                                 f"({'the folder does not exist' if not path.is_dir() else 'not a CALVIN split'})")
     return path
 
 
@@ -719,7 +724,7 @@ def write_split_config(out_dir: str | os.PathLike, *, scene: str = "calvin_scene
         from hydra import compose, initialize_config_dir
         from omegaconf import OmegaConf
     except ImportError as err:
-        raise CalvinNotInstalledError(f"cannot import calvin_env / hydra ({err}).\n{CALVIN_INSTALL}") from err
+        raise CalvinNotInstalledError(f"cannot import calvin_env / hydra ({err}); {CALVIN_INSTALL}") from err
     root = Path(calvin_env.__file__).resolve().parents[1]
     overrides = ["cameras=static_and_gripper", "use_vr=false", f"scene={scene}", "robot=panda_longer_finger",
                  f"data_path={root / 'data'}"]
@@ -745,7 +750,7 @@ def make_calvin_env(config: CalvinEvalConfig) -> Any:
 
         import calvin_env  # noqa: F401
     except ImportError as err:
-        raise CalvinNotInstalledError(f"cannot import calvin_env / hydra ({err}).\n{CALVIN_INSTALL}") from err
+        raise CalvinNotInstalledError(f"cannot import calvin_env / hydra ({err}); {CALVIN_INSTALL}") from err
     render_config = OmegaConf.load(path / ".hydra" / "merged_config.yaml")
     return hydra.utils.instantiate(render_config.env, show_gui=False, use_vr=False, use_scene_info=True, use_egl=True)
 
@@ -757,8 +762,9 @@ def make_calvin_oracle(config: CalvinEvalConfig) -> Any:
         import hydra
         from omegaconf import OmegaConf
     except ImportError as err:
-        raise CalvinNotInstalledError(f"cannot import calvin_env / hydra / omegaconf ({err}).\n{CALVIN_INSTALL}") from err
+        raise CalvinNotInstalledError(
+            f"cannot import calvin_env / hydra / omegaconf ({err}); {CALVIN_INSTALL}") from err
     path = Path(config.tasks_config) if config.tasks_config else Path(calvin_env.__file__).resolve().parents[1] / "conf" / "tasks" / "new_playtable_tasks.yaml"
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"CALVIN task definitions not found at {path}; set CalvinEvalConfig.tasks_config")
+        raise InputNotFoundError(f"CALVIN task definitions not found at {path}; set CalvinEvalConfig.tasks_config")
     return hydra.utils.instantiate(OmegaConf.load(path))

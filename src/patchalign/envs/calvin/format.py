@@ -61,6 +61,7 @@ import numpy as np
 
 from patchalign.envs.conversion import ConversionSummary, open_output_store, restricted_loads
 from patchalign.envs.keyframes import discover_keyframes
+from patchalign.errors import InputNotFoundError, InvalidInputError
 
 if TYPE_CHECKING:
     from patchalign.data import Episode, EpisodeStore
@@ -342,21 +343,22 @@ def _camera_from_config(path: Path) -> CalvinStaticCamera:
     try:
         import yaml
     except ImportError as err:
-        raise ValueError(f"{path}: reading CALVIN's camera config needs PyYAML (pip install pyyaml)") from err
+        raise InvalidInputError(f"{path}: reading CALVIN's camera config needs PyYAML (pip install pyyaml)") from err
     try:
         config = yaml.safe_load(path.read_text())
     except yaml.YAMLError as err:
-        raise ValueError(f"{path}: not readable YAML ({err})") from err
+        raise InvalidInputError(f"{path}: not readable YAML ({err})") from err
     static = _find_static_camera(config)
     if static is None:
-        raise ValueError(f"{path}: no static camera (a 'cameras: static:' entry with look_from/look_at/fov) found")
+        raise InvalidInputError(f"{path}: no static camera (a 'cameras: static:' entry with look_from/look_at/fov) "
+                                "found")
     try:
         return CalvinStaticCamera.look_at(
             static["look_from"], static["look_at"], static["up_vector"], float(static["fov"]),
             int(static["width"]), int(static["height"]), source=str(path),
         )  # fmt: skip
     except (KeyError, TypeError, ValueError) as err:
-        raise ValueError(f"{path}: static camera entry is incomplete ({type(err).__name__}: {err})") from err
+        raise InvalidInputError(f"{path}: static camera entry is incomplete ({type(err).__name__}: {err})") from err
 
 
 def _find_static_camera(node: Any) -> dict[str, Any] | None:
@@ -414,29 +416,30 @@ def read_calvin_frame(path: str | os.PathLike) -> CalvinFrame:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"missing CALVIN frame {path}")
+        raise InputNotFoundError(f"missing CALVIN frame {path}")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {key: data[key] for key in data.files}
     except (OSError, ValueError, EOFError) as err:
-        raise ValueError(f"{path}: not a readable .npz ({err})") from err
+        raise InvalidInputError(f"{path}: not a readable .npz ({err})") from err
 
     def need(key: str, shape: tuple[int | None, ...], kind: str) -> np.ndarray:
         if key not in arrays:
-            raise ValueError(f"{path}: key '{key}' missing (has {sorted(arrays)})")
+            raise InvalidInputError(f"{path}: key '{key}' missing (has {sorted(arrays)})")
         arr = arrays[key]
         if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
-            raise ValueError(f"{path}: '{key}' should have shape {tuple('*' if s is None else s for s in shape)}, got {arr.shape}")
+            raise InvalidInputError(f"{path}: '{key}' should have shape "
+                                    f"{tuple('*' if s is None else s for s in shape)}, got {arr.shape}")
         if kind == "uint8" and arr.dtype != np.uint8:
-            raise ValueError(f"{path}: '{key}' should be uint8, got {arr.dtype}")
+            raise InvalidInputError(f"{path}: '{key}' should be uint8, got {arr.dtype}")
         if kind == "float" and not np.issubdtype(arr.dtype, np.floating):
-            raise ValueError(f"{path}: '{key}' should be float, got {arr.dtype}")
+            raise InvalidInputError(f"{path}: '{key}' should be float, got {arr.dtype}")
         return arr
 
     rgb = need("rgb_static", (None, None, 3), "uint8")
     depth = need("depth_static", (None, None), "float")
     if depth.shape != rgb.shape[:2]:
-        raise ValueError(f"{path}: depth_static {depth.shape} and rgb_static {rgb.shape[:2]} differ in size")
+        raise InvalidInputError(f"{path}: depth_static {depth.shape} and rgb_static {rgb.shape[:2]} differ in size")
     frame = CalvinFrame(
         rgb_static=rgb,
         depth_static=depth,
@@ -447,7 +450,7 @@ def read_calvin_frame(path: str | os.PathLike) -> CalvinFrame:
         depth_gripper=arrays.get("depth_gripper"),
     )
     if not (np.isfinite(frame.robot_obs).all() and np.isfinite(frame.actions).all()):
-        raise ValueError(f"{path}: robot_obs or actions contain NaN or inf")
+        raise InvalidInputError(f"{path}: robot_obs or actions contain NaN or inf")
     return frame
 
 
@@ -479,7 +482,7 @@ def _load_object_npy(path: Path) -> Any:
             else:
                 raise ValueError(f"unsupported .npy format version {version}")
         except ValueError as err:
-            raise ValueError(f"{path}: not a readable .npy file ({err})") from err
+            raise InvalidInputError(f"{path}: not a readable .npy file ({err})") from err
         if dtype.hasobject:
             # numpy pickles object arrays whole after the header.
             return restricted_loads(handle.read(), source=str(path))
@@ -496,7 +499,7 @@ def read_language_segments(split_dir: str | os.PathLike) -> list[LanguageSegment
     """
     path = Path(split_dir) / "lang_annotations" / "auto_lang_ann.npy"
     if not path.is_file():
-        raise FileNotFoundError(f"no language annotations at {path}")
+        raise InputNotFoundError(f"no language annotations at {path}")
     content = _load_object_npy(path)
     if isinstance(content, np.ndarray) and content.dtype == object and content.shape == ():
         content = content.item()
@@ -505,14 +508,16 @@ def read_language_segments(split_dir: str | os.PathLike) -> list[LanguageSegment
         texts = content["language"]["ann"]
         tasks = content["language"]["task"]
     except (TypeError, KeyError, IndexError) as err:
-        raise ValueError(f"{path}: expected a dict with info.indx, language.ann and language.task ({err!r} missing)") from err
+        raise InvalidInputError(f"{path}: expected a dict with info.indx, language.ann and language.task ({err!r} "
+                                "missing)") from err
     if not (len(ranges) == len(texts) == len(tasks)):
-        raise ValueError(f"{path}: {len(ranges)} ranges, {len(texts)} instructions and {len(tasks)} tasks: lengths differ")
+        raise InvalidInputError(f"{path}: {len(ranges)} ranges, {len(texts)} instructions and {len(tasks)} tasks: "
+                                "lengths differ")
     segments = []
     for i, (rng, text, task) in enumerate(zip(ranges, texts, tasks)):
         start, end = (int(x) for x in rng)
         if end < start:
-            raise ValueError(f"{path}: segment {i} has end {end} < start {start}")
+            raise InvalidInputError(f"{path}: segment {i} has end {end} < start {start}")
         segments.append(LanguageSegment(index=i, start=start, end=end, instruction=str(text), task=str(task)))
     return segments
 
@@ -536,7 +541,7 @@ def resolve_tasks(tasks: Sequence[str]) -> dict[str, str]:
             label = next((k for k, v in PAPER_TASK_IDS.items() if v == task), task)
             out[task] = label
         else:
-            raise ValueError(
+            raise InvalidInputError(
                 f"unknown CALVIN task {task!r}; the paper's tasks are {list(PAPER_TASK_IDS)} "
                 f"(= {list(PAPER_TASK_IDS.values())}); CALVIN's ids are {list(CALVIN_TASKS)}"
             )
@@ -549,7 +554,8 @@ def _split_dir(src: Path, split: str) -> Path:
         return src / split
     if (src / "lang_annotations").is_dir():
         return src
-    raise FileNotFoundError(f"no CALVIN split at {src / split} (expected {src / split}/lang_annotations/auto_lang_ann.npy)")
+    raise InputNotFoundError(f"no CALVIN split at {src / split} (expected "
+                             f"{src / split}/lang_annotations/auto_lang_ann.npy)")
 
 
 def _recording_ranges(split_dir: Path) -> np.ndarray | None:
@@ -558,7 +564,7 @@ def _recording_ranges(split_dir: Path) -> np.ndarray | None:
         return None
     ranges = np.load(path, allow_pickle=False)
     if ranges.ndim != 2 or ranges.shape[1] != 2:
-        raise ValueError(f"{path}: expected (N, 2) start/end frame ids, got {ranges.shape}")
+        raise InvalidInputError(f"{path}: expected (N, 2) start/end frame ids, got {ranges.shape}")
     return ranges.astype(np.int64)
 
 
@@ -584,7 +590,7 @@ def _segment_episode(
     frames = [read_calvin_frame(frame_path(split_dir, i)) for i in range(segment.start, segment.end + 1)]
     sizes = {f.depth_static.shape for f in frames}
     if sizes != {(camera.height, camera.width)}:
-        raise ValueError(
+        raise InvalidInputError(
             f"{split_dir}: segment {segment.index} has static images of size {sorted(sizes)}, the camera config says "
             f"{(camera.height, camera.width)}"
         )
@@ -654,7 +660,7 @@ def convert_calvin(
     from patchalign.data import Episode
 
     if demos_per_task is not None and demos_per_task < 1:
-        raise ValueError(f"demos_per_task must be >= 1 or None, got {demos_per_task}")
+        raise InvalidInputError(f"demos_per_task must be >= 1 or None, got {demos_per_task}")
     wanted = resolve_tasks(tasks)
     split_dir = _split_dir(Path(src), split)
     camera = load_static_camera(split_dir)

@@ -10,6 +10,7 @@ from __future__ import annotations
 from types import ModuleType
 
 from patchalign.envs.rendering import ensure_gl_backend
+from patchalign.errors import MissingExtraError
 
 INSTALL_HINT = "pip install 'patchalign[metaworld]'"
 
@@ -22,15 +23,16 @@ def import_metaworld() -> ModuleType:
     """Import and return ``metaworld`` (which imports ``mujoco``).
 
     Raises:
-        ImportError: saying how to install the extra when metaworld or
-            mujoco is missing.
+        MissingExtraError: (an ImportError) saying how to install the extra
+            when metaworld or mujoco is missing.
     """
     ensure_gl_backend()
     try:
         import metaworld
         import metaworld.env_dict  # noqa: F401 - the task registry used by the env
     except ImportError as err:
-        raise ImportError(
-            f"the Meta-World benchmark needs metaworld and mujoco ({err}); install them with: {INSTALL_HINT}"
+        raise MissingExtraError(
+            f"the Meta-World benchmark needs the 'metaworld' extra (metaworld and mujoco), which is not installed "
+            f"({err}): {INSTALL_HINT}"
         ) from err
     return metaworld

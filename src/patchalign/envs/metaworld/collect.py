@@ -49,6 +49,7 @@ from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
 from patchalign.envs.metaworld.seeds import EPISODES_PER_SPACE, episode_seed
 from patchalign.envs.metaworld.defaults import ACTION_TARGETS, DEFAULT_ACTION_TARGET, DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
 from patchalign.envs.metaworld.tasks import DEFAULT_WORKSPACE, expert_policy, validate_task
+from patchalign.errors import InvalidInputError
 
 logger = logging.getLogger(__name__)
 
@@ -92,25 +93,29 @@ class CollectConfig:
         object.__setattr__(self, "tasks", tuple(validate_task(t) for t in self.tasks))
         object.__setattr__(self, "cameras", tuple(self.cameras))
         if not self.tasks:
-            raise ValueError("CollectConfig.tasks is empty")
+            raise InvalidInputError("CollectConfig.tasks is empty")
         if not self.cameras:
-            raise ValueError("CollectConfig.cameras is empty")
+            raise InvalidInputError("CollectConfig.cameras is empty")
         for name in ("demos", "image_size", "max_attempts_per_demo", "max_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"CollectConfig.{name} must be a positive int, got {value!r}")
+                raise InvalidInputError(f"CollectConfig.{name} must be a positive int, got {value!r}")
         if self.demos * self.max_attempts_per_demo > EPISODES_PER_SPACE:
-            raise ValueError(f"CollectConfig: demos * max_attempts_per_demo must stay below {EPISODES_PER_SPACE}")
+            raise InvalidInputError("CollectConfig: demos * max_attempts_per_demo must stay below "
+                                    f"{EPISODES_PER_SPACE}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"CollectConfig.seed must be a non-negative int, got {self.seed!r}")
+            raise InvalidInputError(f"CollectConfig.seed must be a non-negative int, got {self.seed!r}")
         if isinstance(self.steps_after_success, bool) or not isinstance(self.steps_after_success, int) or self.steps_after_success < 0:
-            raise ValueError(f"CollectConfig.steps_after_success must be an int >= 0, got {self.steps_after_success!r}")
+            raise InvalidInputError("CollectConfig.steps_after_success must be an int >= 0, got "
+                                    f"{self.steps_after_success!r}")
         if self.max_steps > MAX_EPISODE_STEPS:
-            raise ValueError(f"CollectConfig.max_steps must be <= {MAX_EPISODE_STEPS}, got {self.max_steps}")
+            raise InvalidInputError(f"CollectConfig.max_steps must be <= {MAX_EPISODE_STEPS}, got {self.max_steps}")
         if self.render_quality not in ("fast", "default"):
-            raise ValueError(f"CollectConfig.render_quality must be 'fast' or 'default', got {self.render_quality!r}")
+            raise InvalidInputError("CollectConfig.render_quality must be 'fast' or 'default', got "
+                                    f"{self.render_quality!r}")
         if self.action_target not in ACTION_TARGETS:
-            raise ValueError(f"CollectConfig.action_target must be one of {ACTION_TARGETS}, got {self.action_target!r}")
+            raise InvalidInputError(f"CollectConfig.action_target must be one of {ACTION_TARGETS}, got "
+                                    f"{self.action_target!r}")
 
     def store_settings(self) -> dict[str, Any]:
         """The settings every episode of a store must share (JSON)."""
@@ -229,7 +234,7 @@ def record_expert_episode(
     from patchalign.data import Episode
 
     if action_target not in ACTION_TARGETS:
-        raise ValueError(f"action_target must be one of {ACTION_TARGETS}, got {action_target!r}")
+        raise InvalidInputError(f"action_target must be one of {ACTION_TARGETS}, got {action_target!r}")
     success_step = expert_success_step(env, expert, seed)
     if success_step is None:
         return None, 0
@@ -417,13 +422,13 @@ def open_collection_store(out: str | Path, config: CollectConfig) -> Any:
     existing = store.metadata.get("collect_settings")
     if existing is None:
         if len(store):
-            raise ValueError(f"{root} holds episodes that were not collected by `patchalign collect metaworld`")
+            raise InvalidInputError(f"{root} holds episodes that were not collected by `patchalign collect metaworld`")
         store.update_metadata(benchmark="metaworld", collect_settings=settings)
         return store
     different = {k: (existing.get(k), settings[k]) for k in _STORE_SETTINGS if existing.get(k) != settings[k]}
     if different:
         details = ", ".join(f"{k}: stored {a!r}, asked {b!r}" for k, (a, b) in different.items())
-        raise ValueError(f"{root} was collected with other settings ({details}); use another --out folder")
+        raise InvalidInputError(f"{root} was collected with other settings ({details}); use another --out folder")
     return store
 
 
@@ -453,8 +458,8 @@ def _remember_failure(store: Any, key: str, seed: int) -> None:
 def parse_cameras(camera: str | None, cameras: str | None) -> tuple[str, ...]:
     """The camera list from ``--camera NAME`` / ``--cameras a,b`` (not both)."""
     if camera and cameras:
-        raise ValueError("give --camera or --cameras, not both")
+        raise InvalidInputError("give --camera or --cameras, not both")
     names: Sequence[str] = [c.strip() for c in (cameras or camera or ",".join(DEFAULT_CAMERAS)).split(",") if c.strip()]
     if not names:
-        raise ValueError("no camera given")
+        raise InvalidInputError("no camera given")
     return tuple(names)

@@ -43,6 +43,7 @@ import numpy as np
 from patchalign.envs.metaworld.defaults import DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
 from patchalign.envs.metaworld._deps import import_metaworld
 from patchalign.envs.metaworld.tasks import CAMERA_PLACEMENTS, DEFAULT_WORKSPACE, instruction_for, validate_task
+from patchalign.errors import InvalidInputError
 from patchalign.envs.rendering import (
     RenderSettings,
     RgbdRenderer,
@@ -108,10 +109,10 @@ def _image_size(image_size: int | Sequence[int]) -> tuple[int, int]:
         height = width = int(image_size)
     else:
         if len(image_size) != 2:
-            raise ValueError(f"image_size must be an int or (height, width), got {image_size!r}")
+            raise InvalidInputError(f"image_size must be an int or (height, width), got {image_size!r}")
         height, width = (int(v) for v in image_size)
     if height < 8 or width < 8:
-        raise ValueError(f"image_size must be at least 8 pixels, got {(height, width)}")
+        raise InvalidInputError(f"image_size must be at least 8 pixels, got {(height, width)}")
     return height, width
 
 
@@ -165,7 +166,8 @@ class MetaWorldEnv:
         self.instruction = instruction_for(task)
         _check_seed(seed)
         if not 1 <= max_steps <= MAX_EPISODE_STEPS:
-            raise ValueError(f"max_steps must be in [1, {MAX_EPISODE_STEPS}] (Meta-World's limit), got {max_steps}")
+            raise InvalidInputError(f"max_steps must be in [1, {MAX_EPISODE_STEPS}] (Meta-World's limit), got "
+                                    f"{max_steps}")
         if isinstance(cameras, str):
             cameras = (cameras,)
         if render and not cameras:
@@ -432,7 +434,7 @@ def _model_camera_id(model: Any, name: str) -> int:
     try:
         return camera_id(model, name)
     except ValueError as err:
-        raise ValueError(f"{err}, or the placements {sorted(CAMERA_PLACEMENTS)}") from None
+        raise InvalidInputError(f"{err}, or the placements {sorted(CAMERA_PLACEMENTS)}") from None
 
 
 def _check_distinct_model_cameras(cameras: Sequence[str]) -> None:
@@ -466,7 +468,7 @@ def _make_raw_env(task: str, seed: int) -> tuple[Any, Any]:
     classes = metaworld.env_dict.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
     key = f"{task}-goal-observable"
     if key not in classes:
-        raise ValueError(f"the installed metaworld has no task {task!r} (looked for {key!r})")
+        raise InvalidInputError(f"the installed metaworld has no task {task!r} (looked for {key!r})")
     # The class seeds numpy's global generator only around its constructor
     # and restores it, so building an env never changes the caller's randomness.
     env = classes[key](seed=int(seed))

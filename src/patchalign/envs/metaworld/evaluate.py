@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from patchalign.envs.predictors import CheckpointPredictor, preloaded
+from patchalign.errors import InputNotFoundError, InvalidInputError
 from patchalign.train.checkpoint import train_config_of
 
 log = logging.getLogger(__name__)
@@ -48,8 +49,8 @@ def trained_cameras(train_config: dict[str, Any]) -> tuple[str, ...]:
         opened = EpisodeStore.open(store)
         if len(opened):
             return tuple(opened.episode_meta(0).cameras)
-    raise ValueError(f"the policy was trained on every camera of its store ({store!r}), which is not here: "
-                     "cannot tell which Meta-World views to render; set data.cameras in its config")
+    raise InputNotFoundError(f"the policy was trained on every camera of its store ({store!r}), which is not here: "
+                             "cannot tell which Meta-World views to render; set data.cameras in its config")
 
 
 def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: int, seeds: list[int],
@@ -162,6 +163,6 @@ def _oracle_target(cfg: dict[str, Any]) -> str:
     """The trajectory target rule of a train config dict (what the oracle must return)."""
     data = cfg.get("data", {})
     if data.get("mode", "keypose") != "trajectory" or data.get("trajectory_to_keyframe"):
-        raise ValueError("the Meta-World oracle evaluates trajectory-mode targets (data.mode='trajectory', "
-                         "without trajectory_to_keyframe)")
+        raise InvalidInputError("the Meta-World oracle evaluates trajectory-mode targets (data.mode='trajectory', "
+                                "without trajectory_to_keyframe)")
     return data.get("trajectory_target", "measured")

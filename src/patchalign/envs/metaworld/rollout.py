@@ -39,6 +39,7 @@ from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
 from patchalign.envs.metaworld.seeds import episode_seed
 from patchalign.envs.metaworld.tasks import validate_task
 from patchalign.envs.runner import StepOutcome, run_closed_loop
+from patchalign.errors import InvalidInputError
 from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
 logger = logging.getLogger(__name__)
@@ -69,14 +70,15 @@ class RolloutConfig:
         for name in ("nhist", "horizon", "replan_every", "steps_per_waypoint", "max_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"RolloutConfig.{name} must be a positive int, got {value!r}")
+                raise InvalidInputError(f"RolloutConfig.{name} must be a positive int, got {value!r}")
         if self.replan_every > self.horizon * self.steps_per_waypoint:
-            raise ValueError(
+            raise InvalidInputError(
                 f"RolloutConfig.replan_every={self.replan_every} exceeds the plan's length "
                 f"horizon * steps_per_waypoint = {self.horizon * self.steps_per_waypoint} steps"
             )
         if self.max_steps > MAX_EPISODE_STEPS:
-            raise ValueError(f"RolloutConfig.max_steps must be <= {MAX_EPISODE_STEPS} (Meta-World's limit), got {self.max_steps}")
+            raise InvalidInputError(f"RolloutConfig.max_steps must be <= {MAX_EPISODE_STEPS} (Meta-World's limit), got "
+                                    f"{self.max_steps}")
 
 
 @dataclass(frozen=True)
@@ -275,13 +277,13 @@ def evaluate_task(
     """
     validate_task(task)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be a positive int, got {episodes!r}")
+        raise InvalidInputError(f"episodes must be a positive int, got {episodes!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive int, got {workers!r}")
+        raise InvalidInputError(f"workers must be a positive int, got {workers!r}")
     if videos and video_dir is None:
-        raise ValueError("videos > 0 needs a video_dir")
+        raise InvalidInputError("videos > 0 needs a video_dir")
     if video_format not in ("gif", "mp4"):
-        raise ValueError(f"video_format must be 'gif' or 'mp4', got {video_format!r}")
+        raise InvalidInputError(f"video_format must be 'gif' or 'mp4', got {video_format!r}")
     # Validated once, here, rather than in every worker.
     config = RolloutConfig(nhist=nhist, horizon=horizon, replan_every=replan_every,
                            steps_per_waypoint=steps_per_waypoint, max_steps=max_steps, device=device)

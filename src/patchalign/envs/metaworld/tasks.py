@@ -17,6 +17,7 @@ from __future__ import annotations
 from typing import Any
 
 from patchalign.envs.rendering import CameraPlacement
+from patchalign.errors import InvalidInputError
 from patchalign.geometry import WorkspaceBounds
 
 # The 50 v3 tasks of metaworld 3.1.1, in alphabetical order. Used for
@@ -220,7 +221,7 @@ def workspace_named(name: str, task: str) -> WorkspaceBounds:
     """
     validate_task(task)
     if name not in WORKSPACES:
-        raise ValueError(f"unknown Meta-World workspace {name!r}; known: {sorted(WORKSPACES)}")
+        raise InvalidInputError(f"unknown Meta-World workspace {name!r}; known: {sorted(WORKSPACES)}")
     return above_table_workspace(task) if name == "above_table" else WORKSPACES[name]
 
 
@@ -231,7 +232,7 @@ def validate_task(task: str) -> str:
         ValueError: listing the valid names.
     """
     if task not in INSTRUCTIONS:
-        raise ValueError(
+        raise InvalidInputError(
             f"unknown Meta-World task {task!r}; valid v3 tasks are: {', '.join(TASK_NAMES)} "
             f"(or the sets {sorted(TASK_SETS)})"
         )
@@ -258,7 +259,7 @@ def parse_task_list(spec: str) -> list[str]:
             if validate_task(task) not in names:
                 names.append(task)
     if not names:
-        raise ValueError(f"no task given in {spec!r}; valid v3 tasks are: {', '.join(TASK_NAMES)}")
+        raise InvalidInputError(f"no task given in {spec!r}; valid v3 tasks are: {', '.join(TASK_NAMES)}")
     return names
 
 

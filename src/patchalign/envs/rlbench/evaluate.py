@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from patchalign.envs.runner import StepOutcome, run_closed_loop
+from patchalign.errors import InvalidInputError, MissingExtraError
 from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
 logger = logging.getLogger(__name__)
@@ -81,7 +82,7 @@ which defines the task variations of these tasks):
 (3DDA also notes that close_jar's success condition in that fork needs the fix of MohitShridhar/RLBench pull request 1.)"""
 
 
-class RLBenchNotInstalledError(ImportError):
+class RLBenchNotInstalledError(MissingExtraError):
     """rlbench / PyRep / CoppeliaSim are not importable."""
 
 
@@ -111,17 +112,18 @@ class RLBenchEvalConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.tasks, str):
-            raise ValueError(f"RLBenchEvalConfig.tasks must be a list of names, got the string {self.tasks!r}")
+            raise InvalidInputError(f"RLBenchEvalConfig.tasks must be a list of names, got the string {self.tasks!r}")
         self.tasks = tuple(self.tasks)
         self.cameras = tuple(self.cameras)
         if not self.tasks or not self.cameras:
-            raise ValueError("RLBenchEvalConfig: tasks and cameras must be non-empty")
+            raise InvalidInputError("RLBenchEvalConfig: tasks and cameras must be non-empty")
         for name in ("episodes_per_task", "max_keyposes", "nhist"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
-                raise ValueError(f"RLBenchEvalConfig.{name} must be an int >= 1, got {value!r}")
+                raise InvalidInputError(f"RLBenchEvalConfig.{name} must be an int >= 1, got {value!r}")
         if not 0.0 < self.gripper_threshold < 1.0:
-            raise ValueError(f"RLBenchEvalConfig.gripper_threshold must be in (0, 1), got {self.gripper_threshold}")
+            raise InvalidInputError("RLBenchEvalConfig.gripper_threshold must be in (0, 1), got "
+                                    f"{self.gripper_threshold}")
 
 
 # ------------------------------------------------------------------- batches
@@ -284,7 +286,10 @@ class _RLBenchEnvironment:
             from rlbench.environment import Environment
             from rlbench.observation_config import ObservationConfig
         except ImportError as err:
-            raise RLBenchNotInstalledError(f"cannot import rlbench ({err}).\n{RLBENCH_INSTALL}") from err
+            raise RLBenchNotInstalledError(
+                f"cannot import rlbench ({err}): RLBench evaluation needs CoppeliaSim 4.1, PyRep and PerAct's RLBench "
+                "fork, none of them on PyPI; docs/benchmarks.md (and patchalign.envs.rlbench.evaluate.RLBENCH_INSTALL) "
+                "gives the install steps") from err
         errors: list[type[BaseException]] = [InvalidActionError]
         try:
             from pyrep.errors import ConfigurationPathError, IKError

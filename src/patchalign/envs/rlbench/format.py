@@ -56,6 +56,8 @@ from typing import Any
 
 import numpy as np
 
+from patchalign.errors import InvalidInputError
+
 
 logger = logging.getLogger(__name__)
 
@@ -104,7 +106,8 @@ def poses_to_xyzw(poses: np.ndarray, *, order: str, name: str) -> np.ndarray:
     try:
         check_unit_quaternion(quat, atol=1e-3, name=f"{name} quaternion ({order})")
     except ValueError as err:
-        raise ValueError(f"{err}; the data are not poses of this layout or the quaternion order is wrong") from None
+        raise InvalidInputError(f"{err}; the data are not poses of this layout or the quaternion order is "
+                                "wrong") from None
     quat = reorder_quaternion(quat, src=order, dst="xyzw").numpy()
     out = np.concatenate([arr[:, :3], quat, arr[:, 7:8]], axis=1)
     return out.astype(np.float32)
@@ -136,5 +139,5 @@ def select_tasks(found: Sequence[str], wanted: Sequence[str] | None, where: Path
         return set(found)
     missing = sorted(set(wanted) - set(found))
     if missing:
-        raise ValueError(f"tasks {missing} not found in {where}; available: {sorted(set(found))}")
+        raise InvalidInputError(f"tasks {missing} not found in {where}; available: {sorted(set(found))}")
     return set(wanted)

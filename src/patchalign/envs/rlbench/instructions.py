@@ -16,6 +16,7 @@ import numpy as np
 
 from patchalign.envs.conversion import ConversionSummary, restricted_loads, save_npy_atomic
 from patchalign.envs.rlbench.format import INSTRUCTION_FEATURES_DIR, to_numpy
+from patchalign.errors import InputNotFoundError, InvalidInputError
 
 
 logger = logging.getLogger(__name__)
@@ -40,7 +41,8 @@ class InstructionTable:
         """Append instruction strings for (task, variation)."""
         texts = list(texts)
         if not texts or not all(isinstance(t, str) and t.strip() for t in texts):
-            raise ValueError(f"{where}: instructions for {task}+{variation} must be non-empty strings, got {texts!r}")
+            raise InvalidInputError(f"{where}: instructions for {task}+{variation} must be non-empty strings, got "
+                                    f"{texts!r}")
         self.texts.setdefault((task, int(variation)), []).extend(t.strip() for t in texts)
 
 
@@ -66,7 +68,7 @@ def load_instructions(path: str | os.PathLike) -> InstructionTable:
     """
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"instructions: {path} does not exist")
+        raise InputNotFoundError(f"instructions: {path} does not exist")
     table = InstructionTable(source=str(path))
     if path.is_dir():
         _instructions_from_raw_tree(path, table)
@@ -77,16 +79,17 @@ def load_instructions(path: str | os.PathLike) -> InstructionTable:
     elif path.suffix in (".pkl", ".pickle"):
         _instructions_from_pickle(path, table)
     else:
-        raise ValueError(f"instructions: {path} should be a folder of raw RLBench demos, a .json, .txt or .pkl file")
+        raise InvalidInputError(f"instructions: {path} should be a folder of raw RLBench demos, a .json, .txt or .pkl "
+                                "file")
     if not table.texts and not table.features:
-        raise ValueError(f"instructions: no instructions found in {path}")
+        raise InvalidInputError(f"instructions: no instructions found in {path}")
     return table
 
 
 def split_task_variation(key: str, where: str) -> tuple[str, int]:
     task, sep, variation = str(key).rpartition("+")
     if not sep or not task or not variation.isdigit():
-        raise ValueError(f"{where}: expected a key 'task+variation' (e.g. 'close_jar+0'), got {key!r}")
+        raise InvalidInputError(f"{where}: expected a key 'task+variation' (e.g. 'close_jar+0'), got {key!r}")
     return task, int(variation)
 
 
@@ -95,21 +98,22 @@ def _as_text_list(value: Any, where: str) -> list[str]:
         return [value]
     if isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value):
         return list(value)
-    raise ValueError(f"{where}: expected a string or a list of strings, got {type(value).__name__}")
+    raise InvalidInputError(f"{where}: expected a string or a list of strings, got {type(value).__name__}")
 
 
 def _instructions_from_json(path: Path, table: InstructionTable) -> None:
     try:
         content = json.loads(path.read_text())
     except json.JSONDecodeError as err:
-        raise ValueError(f"instructions: {path} is not valid JSON ({err})") from err
+        raise InvalidInputError(f"instructions: {path} is not valid JSON ({err})") from err
     if not isinstance(content, dict):
-        raise ValueError(f"instructions: {path} should hold a JSON object")
+        raise InvalidInputError(f"instructions: {path} should hold a JSON object")
     for key, value in content.items():
         if isinstance(value, dict):
             for variation, texts in value.items():
                 if not str(variation).isdigit():
-                    raise ValueError(f"instructions: {path}: variation keys of {key!r} must be integers, got {variation!r}")
+                    raise InvalidInputError(f"instructions: {path}: variation keys of {key!r} must be integers, got "
+                                            f"{variation!r}")
                 table.add_texts(key, int(variation), _as_text_list(texts, f"{path}[{key}][{variation}]"), str(path))
         else:
             task, variation = split_task_variation(key, str(path))
@@ -123,7 +127,8 @@ def _instructions_from_txt(path: Path, table: InstructionTable) -> None:
             continue
         key, sep, text = line.partition("\t")
         if not sep:
-            raise ValueError(f"instructions: {path}:{number}: expected 'task+variation<TAB>instruction', got {line!r}")
+            raise InvalidInputError(f"instructions: {path}:{number}: expected 'task+variation<TAB>instruction', got "
+                                    f"{line!r}")
         task, variation = split_task_variation(key.strip(), f"{path}:{number}")
         table.add_texts(task, variation, [text], f"{path}:{number}")
 
@@ -131,7 +136,8 @@ def _instructions_from_txt(path: Path, table: InstructionTable) -> None:
 def _instructions_from_pickle(path: Path, table: InstructionTable) -> None:
     content = restricted_loads(path.read_bytes(), source=str(path))
     if not isinstance(content, dict) or not all(isinstance(v, dict) for v in content.values()):
-        raise ValueError(f"instructions: {path}: expected {{task: {{variation: features or [str]}}}}, got {type(content).__name__}")
+        raise InvalidInputError(f"instructions: {path}: expected {{task: {{variation: features or [str]}}}}, got "
+                                f"{type(content).__name__}")
     for task, per_variation in content.items():
         for variation, value in per_variation.items():
             where = f"{path}[{task!r}][{variation!r}]"
@@ -140,7 +146,8 @@ def _instructions_from_pickle(path: Path, table: InstructionTable) -> None:
                 continue
             features = to_numpy(value)
             if features.ndim != 3 or not np.issubdtype(features.dtype, np.floating):
-                raise ValueError(f"{where}: expected float features of shape (n, L, D), got {features.shape} {features.dtype}")
+                raise InvalidInputError(f"{where}: expected float features of shape (n, L, D), got {features.shape} "
+                                        f"{features.dtype}")
             table.features[(str(task), int(variation))] = features.astype(np.float32)
 
 
@@ -155,11 +162,11 @@ def variation_of_episode(episode_dir: Path) -> int:
     if number_file.is_file():
         value = restricted_loads(number_file.read_bytes(), source=str(number_file))
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-            raise ValueError(f"{number_file}: expected a pickled int, got {type(value).__name__}")
+            raise InvalidInputError(f"{number_file}: expected a pickled int, got {type(value).__name__}")
         return int(value)
     match = re.fullmatch(r"variation(\d+)", episode_dir.parent.parent.name)
     if match is None:
-        raise ValueError(
+        raise InvalidInputError(
             f"{episode_dir}: cannot tell the variation: no variation_number.pkl and the folder is not under "
             "'{task}/variation{V}/episodes/'"
         )
@@ -169,7 +176,7 @@ def variation_of_episode(episode_dir: Path) -> int:
 def task_of_episode(episode_dir: Path) -> str:
     """The task folder above ``{variation folder}/episodes/episodeN``."""
     if episode_dir.parent.name != "episodes":
-        raise ValueError(
+        raise InvalidInputError(
             f"{episode_dir}: expected the raw RLBench layout {{task}}/{{variationV | all_variations}}/episodes/episodeN"
         )
     return episode_dir.parent.parent.parent.name
@@ -183,7 +190,8 @@ def _instructions_from_raw_tree(root: Path, table: InstructionTable) -> None:
         else:
             match = re.fullmatch(r"variation(\d+)", folder.name)
             if match is None:
-                raise ValueError(f"instructions: {desc} is neither in an episode folder nor in a 'variation{{V}}' folder")
+                raise InvalidInputError(f"instructions: {desc} is neither in an episode folder nor in a "
+                                        f"'variation{{V}}' folder")
             task, variation = folder.parent.name, int(match.group(1))
         key = (task, variation)
         if key in table.texts:

@@ -16,6 +16,7 @@ import numpy as np
 from patchalign.envs.conversion import ConversionSummary, open_output_store, restricted_loads
 from patchalign.envs.rlbench.format import RLBENCH_QUATERNION_ORDER, poses_to_xyzw, rgb_from_signed, select_tasks, to_numpy
 from patchalign.envs.rlbench.instructions import InstructionResolver, InstructionTable, load_instructions, split_task_variation
+from patchalign.errors import InputNotFoundError, InvalidInputError
 
 if TYPE_CHECKING:
     from patchalign.data import Episode, EpisodeStore
@@ -58,7 +59,8 @@ class PackagedDemo:
         """Positions of ``names`` on the camera axis; unknown names raise."""
         missing = [c for c in names if c not in self.cameras]
         if missing:
-            raise ValueError(f"{self.path}: cameras {missing} are not stored; this demo has {list(self.cameras)}")
+            raise InvalidInputError(f"{self.path}: cameras {missing} are not stored; this demo has "
+                                    f"{list(self.cameras)}")
         return [self.cameras.index(c) for c in names]
 
 
@@ -78,7 +80,7 @@ def read_packaged_demo(path: str | os.PathLike) -> PackagedDemo:
 
         data = blosc.decompress(raw)
     except Exception as err:  # blosc raises its own error types
-        raise ValueError(
+        raise InvalidInputError(
             f"{path}: not a blosc-compressed packaged demo ({type(err).__name__}: {err}); the file may be truncated "
             f"({len(raw)} bytes)"
         ) from err
@@ -89,17 +91,19 @@ def read_packaged_demo(path: str | os.PathLike) -> PackagedDemo:
 def _validate_packaged(content: Any, path: Path) -> PackagedDemo:
     if not isinstance(content, (list, tuple)) or len(content) != 6:
         got = f"{len(content)} elements" if isinstance(content, (list, tuple)) else type(content).__name__
-        raise ValueError(f"{path}: expected a 6-element list {_PACKAGED_ELEMENTS}, got {got}")
+        raise InvalidInputError(f"{path}: expected a 6-element list {_PACKAGED_ELEMENTS}, got {got}")
     frame_ids_raw, obs_raw, actions_raw, cams_raw, gripper_raw, traj_raw = content
     obs = to_numpy(obs_raw)
     if obs.ndim != 6 or obs.shape[2] != 2 or obs.shape[3] != 3:
-        raise ValueError(f"{path}: element 1 (observations): expected shape (K, ncam, 2, 3, H, W), got {obs.shape}")
+        raise InvalidInputError(f"{path}: element 1 (observations): expected shape (K, ncam, 2, 3, H, W), got "
+                                f"{obs.shape}")
     k, ncam = obs.shape[:2]
     if k < 1:
-        raise ValueError(f"{path}: element 1 (observations): the demo has no keyframes")
+        raise InvalidInputError(f"{path}: element 1 (observations): the demo has no keyframes")
     frame_ids = np.asarray(list(frame_ids_raw), dtype=np.int64)
     if frame_ids.shape != (k,):
-        raise ValueError(f"{path}: element 0 (frame ids): expected {k} ids (K of element 1), got {frame_ids.shape[0]}")
+        raise InvalidInputError(f"{path}: element 0 (frame ids): expected {k} ids (K of element 1), got "
+                                f"{frame_ids.shape[0]}")
     action = _stack_poses(actions_raw, k, path, "element 2 (next keyframe actions)")
     gripper = _stack_poses(gripper_raw, k, path, "element 4 (gripper states)")
     cameras = _camera_names(cams_raw, k, ncam, path)
@@ -120,12 +124,12 @@ def _validate_packaged(content: Any, path: Path) -> PackagedDemo:
 def _stack_poses(items: Any, k: int, path: Path, what: str) -> np.ndarray:
     if not isinstance(items, (list, tuple)) or len(items) != k:
         got = len(items) if isinstance(items, (list, tuple)) else type(items).__name__
-        raise ValueError(f"{path}: {what}: expected a list of K={k} poses of shape (1, 8), got {got}")
+        raise InvalidInputError(f"{path}: {what}: expected a list of K={k} poses of shape (1, 8), got {got}")
     rows = []
     for i, item in enumerate(items):
         arr = to_numpy(item)
         if arr.size != 8:
-            raise ValueError(f"{path}: {what}: item {i} should have shape (1, 8), got {arr.shape}")
+            raise InvalidInputError(f"{path}: {what}: item {i} should have shape (1, 8), got {arr.shape}")
         rows.append(arr.reshape(8))
     return np.stack(rows).astype(np.float32)
 
@@ -133,10 +137,11 @@ def _stack_poses(items: Any, k: int, path: Path, what: str) -> np.ndarray:
 def _camera_names(dicts: Any, k: int, ncam: int, path: Path) -> tuple[str, ...]:
     if not isinstance(dicts, (list, tuple)) or len(dicts) not in (k, k + 1) or not all(isinstance(d, dict) for d in dicts):
         got = len(dicts) if isinstance(dicts, (list, tuple)) else type(dicts).__name__
-        raise ValueError(f"{path}: element 3 (camera dicts): expected K+1={k + 1} dicts {{camera: (u, v)}}, got {got}")
+        raise InvalidInputError(f"{path}: element 3 (camera dicts): expected K+1={k + 1} dicts {{camera: (u, v)}}, got "
+                                f"{got}")
     names = tuple(str(c) for c in dicts[0])
     if len(names) != ncam:
-        raise ValueError(
+        raise InvalidInputError(
             f"{path}: element 3 (camera dicts) names {len(names)} cameras {list(names)}, but element 1 has ncam={ncam}"
         )
     return names
@@ -145,12 +150,13 @@ def _camera_names(dicts: Any, k: int, ncam: int, path: Path) -> tuple[str, ...]:
 def _trajectories(items: Any, k: int, path: Path) -> list[np.ndarray]:
     if not isinstance(items, (list, tuple)) or len(items) not in (0, k):
         got = len(items) if isinstance(items, (list, tuple)) else type(items).__name__
-        raise ValueError(f"{path}: element 5 (trajectories): expected K={k} arrays (N_i, 8) or none, got {got}")
+        raise InvalidInputError(f"{path}: element 5 (trajectories): expected K={k} arrays (N_i, 8) or none, got {got}")
     out = []
     for i, item in enumerate(items):
         arr = to_numpy(item).astype(np.float32)
         if arr.ndim != 2 or arr.shape[1] != 8:
-            raise ValueError(f"{path}: element 5 (trajectories): item {i} should have shape (N, 8), got {arr.shape}")
+            raise InvalidInputError(f"{path}: element 5 (trajectories): item {i} should have shape (N, 8), got "
+                                    f"{arr.shape}")
         out.append(arr)
     return out
 
@@ -160,8 +166,9 @@ def _packaged_task_folders(src_root: Path, split: str) -> list[Path]:
     base = src_root / split if (src_root / split).is_dir() else src_root
     folders = sorted(p for p in base.iterdir() if p.is_dir() and "+" in p.name) if base.is_dir() else []
     if not folders:
-        raise FileNotFoundError(
-            f"no '{{task}}+{{variation}}' folders in {base}; expected 3DDA's layout ROOT/{{train,val}}/{{task}}+{{variation}}/ep{{N}}.dat"
+        raise InputNotFoundError(
+            f"no '{{task}}+{{variation}}' folders in {base}; expected 3DDA's layout "
+            f"ROOT/{{train,val}}/{{task}}+{{variation}}/ep{{N}}.dat"
         )
     return folders
 
@@ -169,7 +176,7 @@ def _packaged_task_folders(src_root: Path, split: str) -> list[Path]:
 def _episode_number(path: Path) -> int:
     match = re.fullmatch(r"ep(\d+)\.dat", path.name)
     if match is None:
-        raise ValueError(f"{path}: expected a file named ep{{N}}.dat")
+        raise InvalidInputError(f"{path}: expected a file named ep{{N}}.dat")
     return int(match.group(1))
 
 

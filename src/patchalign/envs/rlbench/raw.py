@@ -30,6 +30,7 @@ from patchalign.envs.keyframes import (
     discover_keyframes,
     keyframe_observation_frames,
 )
+from patchalign.errors import InputNotFoundError, InvalidInputError
 
 if TYPE_CHECKING:
     from patchalign.data import Episode, EpisodeStore
@@ -44,7 +45,7 @@ class RLBenchDemoStandIn:
     def observations(self) -> list[Any]:
         obs = self.__dict__.get("_observations")
         if not isinstance(obs, list):
-            raise ValueError("the pickled Demo has no list of observations ('_observations')")
+            raise InvalidInputError("the pickled Demo has no list of observations ('_observations')")
         return obs
 
 
@@ -77,13 +78,14 @@ def read_low_dim_obs(path: str | os.PathLike) -> list[Any]:
     elif isinstance(content, list):
         observations = content
     else:
-        raise ValueError(f"{path}: expected a pickled rlbench Demo (or a list of observations), got {type(content).__name__}")
+        raise InvalidInputError(f"{path}: expected a pickled rlbench Demo (or a list of observations), got "
+                                f"{type(content).__name__}")
     if not observations:
-        raise ValueError(f"{path}: the demo has no observations")
+        raise InvalidInputError(f"{path}: the demo has no observations")
     for i, obs in enumerate(observations):
         for attribute in ("gripper_pose", "gripper_open", "joint_velocities", "misc"):
             if getattr(obs, attribute, None) is None:
-                raise ValueError(f"{path}: observation {i} has no '{attribute}'")
+                raise InvalidInputError(f"{path}: observation {i} has no '{attribute}'")
     return observations
 
 
@@ -175,7 +177,8 @@ class RawDemo:
         keys = [f"{camera}_camera_{part}" for part in ("intrinsics", "extrinsics", "near", "far")]
         missing = [key for key in keys if key not in misc]
         if missing:
-            raise ValueError(f"{self.folder}: observation {frame} misc lacks {missing} (camera {camera!r} not recorded?)")
+            raise InvalidInputError(f"{self.folder}: observation {frame} misc lacks {missing} (camera {camera!r} not "
+                                    "recorded?)")
         k, e = rlbench_camera_to_opencv(misc[keys[0]], misc[keys[1]])
         return k, e, float(misc[keys[2]]), float(misc[keys[3]])
 
@@ -183,7 +186,8 @@ class RawDemo:
         """``(H, W, 3)`` uint8 image of ``camera`` at ``frame``."""
         img = _read_png(self.folder / f"{camera}_rgb" / f"{frame}.png")
         if img.ndim != 3 or img.shape[2] < 3:
-            raise ValueError(f"{self.folder / f'{camera}_rgb' / f'{frame}.png'}: expected an RGB image, got shape {img.shape}")
+            raise InvalidInputError(f"{self.folder / f'{camera}_rgb' / f'{frame}.png'}: expected an RGB image, got "
+                                    f"shape {img.shape}")
         return img[..., :3]
 
     def depth(self, camera: str, frame: int) -> np.ndarray:
@@ -194,14 +198,14 @@ class RawDemo:
         try:
             return decode_rlbench_depth(img, near, far)
         except ValueError as err:
-            raise ValueError(f"{path}: {err}") from err
+            raise InvalidInputError(f"{path}: {err}") from err
 
 
 def _read_png(path: Path) -> np.ndarray:
     from PIL import Image
 
     if not path.is_file():
-        raise FileNotFoundError(f"missing image {path}")
+        raise InputNotFoundError(f"missing image {path}")
     with Image.open(path) as img:
         img.load()
         if img.mode not in ("RGB", "RGBA", "L"):
@@ -221,18 +225,19 @@ def read_raw_demo(episode_dir: str | os.PathLike) -> RawDemo:
     folder = Path(episode_dir)
     match = re.fullmatch(r"episode(\d+)", folder.name)
     if match is None:
-        raise ValueError(f"{folder}: expected a folder named episode{{N}}")
+        raise InvalidInputError(f"{folder}: expected a folder named episode{{N}}")
     observations = read_low_dim_obs(folder / "low_dim_obs.pkl")
     poses = []
     velocities = []
     for i, obs in enumerate(observations):
         pose = np.asarray(obs.gripper_pose, dtype=np.float64).reshape(-1)
         if pose.shape != (7,):
-            raise ValueError(f"{folder}: observation {i}: gripper_pose should have 7 values (xyz + quaternion xyzw), got {pose.shape}")
+            raise InvalidInputError(f"{folder}: observation {i}: gripper_pose should have 7 values (xyz + quaternion "
+                                    f"xyzw), got {pose.shape}")
         poses.append(np.concatenate([pose, [float(obs.gripper_open)]]))
         velocities.append(np.asarray(obs.joint_velocities, dtype=np.float64).reshape(-1))
     if len({v.shape for v in velocities}) != 1:
-        raise ValueError(f"{folder}: joint_velocities change length between observations")
+        raise InvalidInputError(f"{folder}: joint_velocities change length between observations")
     descriptions: list[str] = []
     for candidate in (folder / "variation_descriptions.pkl", folder.parent.parent / "variation_descriptions.pkl"):
         if candidate.is_file():
@@ -268,7 +273,7 @@ def _resize_frame(
 
     out_h, out_w = int(size[0]), int(size[1])
     if out_h < 1 or out_w < 1:
-        raise ValueError(f"image_size: expected positive (H, W), got {size}")
+        raise InvalidInputError(f"image_size: expected positive (H, W), got {size}")
     rgb_out = np.asarray(Image.fromarray(rgb).resize((out_w, out_h), Image.Resampling.BILINEAR))
     depth_out = np.asarray(Image.fromarray(depth.astype(np.float32), mode="F").resize((out_w, out_h), Image.Resampling.NEAREST))
     sx, sy = w / out_w, h / out_h
@@ -293,7 +298,7 @@ def _raw_episode(
         demo.poses[:, 7], demo.joint_velocities, velocity_atol=velocity_atol, rest_cooldown=rest_cooldown
     )
     if keyframes.size == 0:
-        raise ValueError(f"{demo.folder}: a demo of {demo.num_frames} frame(s) has no keyframe")
+        raise InvalidInputError(f"{demo.folder}: a demo of {demo.num_frames} frame(s) has no keyframe")
     obs_frames = keyframe_observation_frames(keyframes)
     poses = poses_to_xyzw(demo.poses, order=quaternion_order, name=f"{demo.folder / 'low_dim_obs.pkl'}: gripper_pose")
     rgb_frames, depth_frames, extrinsics = [], [], []
@@ -304,11 +309,13 @@ def _raw_episode(
             k, e, _, _ = demo.camera(camera, int(frame))
             rgb, depth, k = _resize_frame(demo.rgb(camera, int(frame)), demo.depth(camera, int(frame)), k, image_size)
             if rgb.shape[:2] != depth.shape:
-                raise ValueError(f"{demo.folder}: {camera} frame {frame}: rgb {rgb.shape[:2]} and depth {depth.shape} differ in size")
+                raise InvalidInputError(f"{demo.folder}: {camera} frame {frame}: rgb {rgb.shape[:2]} and depth "
+                                        f"{depth.shape} differ in size")
             if t == 0:
                 intrinsics.append(k)
             elif not np.allclose(k, intrinsics[c], rtol=1e-6, atol=1e-6):
-                raise ValueError(f"{demo.folder}: {camera} intrinsics change between frames; expected a fixed camera model")
+                raise InvalidInputError(f"{demo.folder}: {camera} intrinsics change between frames; expected a fixed "
+                                        "camera model")
             rgbs.append(rgb.transpose(2, 0, 1))
             depths.append(depth)
             extr.append(e)
@@ -381,7 +388,7 @@ def convert_rlbench_raw(
     src = Path(src)
     folders = sorted({p.parent for p in src.rglob("low_dim_obs.pkl")}, key=lambda p: (str(p.parent), _number(p.name)))
     if not folders:
-        raise FileNotFoundError(f"no episode folders with low_dim_obs.pkl below {src}")
+        raise InputNotFoundError(f"no episode folders with low_dim_obs.pkl below {src}")
     keep = select_tasks([task_of_episode(f) for f in folders], tasks, src)
     table = instructions if isinstance(instructions, InstructionTable) or instructions is None else load_instructions(instructions)
     store = open_output_store(out_store, append=append, metadata={"source": "rlbench_raw", "cameras": list(cameras)})
