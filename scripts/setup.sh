@@ -48,6 +48,27 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
 fi
 pip_install() { "$VENV/bin/python" -m pip install -q "$@"; }
+# Our own package builds without a warning from its build backend. pip -q hides build output, so
+# a deprecation of something in pyproject.toml (setuptools dates the end of what it deprecates:
+# "By 2027-Feb-18 ... your builds will no longer be supported") would pass unseen until the
+# install breaks. One verbose build of our wheel alone (no dependencies: only our metadata),
+# failing on any warning class of setuptools or of a build frontend, with the warning shown.
+check_build_warnings() {
+  local dir pattern="(Setuptools[A-Za-z]*|BuildBackend)Warning"
+  dir="$(mktemp -d)"
+  if ! "$VENV/bin/python" -m pip wheel --no-deps -v -w "$dir" . > "$dir/build.log" 2>&1; then
+    cat "$dir/build.log" >&2
+    echo "building the patchalign wheel failed" >&2
+    rm -rf "$dir"; exit 1
+  fi
+  if grep -E -q "$pattern" "$dir/build.log"; then
+    echo "building patchalign warns about its own metadata (pyproject.toml); fix it:" >&2
+    grep -E -A12 "$pattern" "$dir/build.log" | sed 's/^ *//' | awk '!seen[$0]++' >&2
+    rm -rf "$dir"; exit 1
+  fi
+  rm -rf "$dir"
+  echo "patchalign's metadata builds without warnings"
+}
 pip_install --upgrade pip
 pip_install "${TORCH_PINS[@]}"
 if [ "$mode" = pinned ]; then
@@ -77,5 +98,6 @@ EOF
 else
   pip_install --upgrade --upgrade-strategy eager -e ".[$EXTRAS]"
 fi
+check_build_warnings
 "$VENV/bin/python" -m pip check
 "$VENV/bin/python" -c "import patchalign, torch, torchvision, open_clip; print('patchalign', patchalign.__version__, 'torch', torch.__version__, 'open_clip', open_clip.__version__)"
