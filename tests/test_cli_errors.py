@@ -21,6 +21,17 @@ from patchalign.cli import DEBUG_ENV, _command_parsers, build_parser, main
 from patchalign.errors import InputNotFoundError, InvalidInputError, MissingExtraError, UserInputError
 
 
+@pytest.fixture(autouse=True)
+def _keep_torch_threads():
+    """A command may set torch's thread count for its process (``collect`` sets one): the tests
+    after these run with the count they had."""
+    import torch
+
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
 def _fake_policy_folder(root: Path) -> Path:
     """A folder that passes for a saved policy up to the point where these commands fail."""
     folder = root / "policy"
