@@ -91,7 +91,7 @@ def first_reaching(points: list[dict[str, Any]], levels: list[float]) -> dict[st
     out: dict[str, dict[str, Any] | None] = {}
     for level in levels:
         if not 0 < level <= 100:
-            raise ValueError(f"success levels are percentages in (0, 100], got {level}")
+            raise InvalidInputError(f"success levels are percentages in (0, 100], got {level}")
         hit = next((p for p in ordered if 100 * p["success"] >= level - 1e-9), None)
         out[f"{level:g}"] = None if hit is None else {
             "step": hit["step"], "success": hit["success"], "position_error_cm": hit.get("position_error_cm"),
