@@ -169,3 +169,80 @@ def test_a_checkpoint_evaluated_with_ddpm_runs_the_full_chain(tmp_path, one_torc
     PatchAlignPolicy(tiny_config(sampler="ddim", num_inference_steps=3)).save_pretrained(tmp_path / "p")
     policy = CheckpointPredictor(str(tmp_path / "p"), sampler="ddpm").policy
     assert policy.config.sampler == "ddpm" and policy.config.inference_steps == policy.config.num_train_timesteps
+
+
+class StatelessPlanner:
+    """``batch -> (B, L, 8)``: each sample's plan depends on its own current pose only (x + 1, x + 2,
+    ...), so a batched prediction must equal the per-episode ones; records the batch sizes."""
+
+    def __init__(self, horizon: int) -> None:
+        self.horizon, self.sizes = horizon, []
+
+    def __call__(self, batch):
+        current = batch["gripper_history"][:, -1, 0].numpy()
+        self.sizes.append(len(current))
+        return np.stack([np.stack([_pose(float(x) + i + 1) for i in range(self.horizon)]) for x in current])
+
+
+def _episode(goal: float, end_after: int | None = None):
+    """A 1-D world: the pose moves to the commanded x; success once x >= goal; 'terminated'
+    after ``end_after`` steps."""
+    state = {"n": 0}
+
+    def step(pose, images):
+        state["n"] += 1
+        if float(pose[0]) >= goal:
+            return StepOutcome(None, success=True)
+        if end_after is not None and state["n"] >= end_after:
+            return StepOutcome(None, done=True, reason="terminated")
+        return StepOutcome(_obs(float(pose[0]), images=images))
+    return step
+
+
+def test_episodes_in_lockstep_give_the_sequential_outcomes_with_shared_plans():
+    from patchalign.envs.runner import run_closed_loop_batch
+
+    goals, ends, starts = [3.0, 40.0, 19.0, 1e9], [None, 5, None, None], [0.0, -30.0, 10.0, 2.0]
+    sequential = []
+    for goal, end, start in zip(goals, ends, starts):
+        loop = ClosedLoop(StatelessPlanner(4), nhist=2, horizon=4, replan_every=2)
+        loop.reset()
+        sequential.append(run_closed_loop(loop, _episode(goal, end), _obs(start), max_steps=12))
+    planner = StatelessPlanner(4)
+    loops = [ClosedLoop(planner, nhist=2, horizon=4, replan_every=2) for _ in goals]
+    for loop in loops:
+        loop.reset()
+    batched = run_closed_loop_batch(loops, [_episode(g, e) for g, e in zip(goals, ends)], [_obs(x) for x in starts],
+                                    planner, max_steps=12)
+    assert [r.__dict__ for r in batched] == [r.__dict__ for r in sequential]
+    assert [r.reason for r in batched] == ["success", "terminated", "success", "max_steps"]
+    # one call per planning step, for the episodes still running: 4, then fewer as they end
+    assert planner.sizes[0] == 4 and planner.sizes == sorted(planner.sizes, reverse=True) and planner.sizes[-1] == 1
+    assert sum(planner.sizes) == sum(loop.predictions for loop in loops)
+
+
+def test_the_lockstep_runner_refuses_mismatched_inputs_and_a_wrong_batch_answer():
+    from patchalign.envs.runner import run_closed_loop_batch
+
+    loops = [ClosedLoop(StatelessPlanner(3), nhist=1, horizon=3) for _ in range(2)]
+    with pytest.raises(ValueError, match="one policy, step function and first observation per episode"):
+        run_closed_loop_batch(loops, [_episode(5.0)], [_obs(0.0)] * 2, StatelessPlanner(3), max_steps=5)
+    one_plan = lambda batch: np.stack([_pose(1.0)] * 3)[None]  # noqa: E731 - always (1, L, 8)
+    with pytest.raises(ValueError, match=r"must return \(2, L, 8\)"):
+        run_closed_loop_batch(loops, [_episode(5.0), _episode(5.0)], [_obs(0.0)] * 2, one_plan, max_steps=5)
+
+
+def test_observe_accept_next_is_select_action():
+    a, b = ClosedLoop(PlanRecorder(4), nhist=2, horizon=4, replan_every=3), ClosedLoop(PlanRecorder(4), nhist=2,
+                                                                                        horizon=4, replan_every=3)
+    a.reset(), b.reset()
+    for x in range(8):
+        want = a.select_action(_obs(float(x)))
+        batch = b.observe(_obs(float(x)))
+        if batch is not None:
+            from patchalign.policy.closed_loop import checked_prediction
+
+            b.accept_plan(checked_prediction(b.predictor, batch, horizon=4))
+        np.testing.assert_array_equal(b.next_pose(), want)
+    with pytest.raises(RuntimeError, match="still has poses queued"):
+        b.accept_plan(np.stack([_pose(0.0)] * 4))

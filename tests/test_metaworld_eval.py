@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -55,12 +56,13 @@ def test_the_oracle_command_reports_the_ceiling_of_a_preset(tmp_path):
 
 def test_the_oracle_command_refuses_a_checkpoint_and_other_benchmarks():
     from patchalign.apps.evaluate import main_eval_args, run_eval
+    from patchalign.errors import InvalidInputError
 
-    with pytest.raises(SystemExit, match="no --checkpoint"):
+    with pytest.raises(InvalidInputError, match="no --checkpoint"):
         run_eval(main_eval_args(["--oracle", "--checkpoint", "x", "--tasks", "reach-v3"]))
-    with pytest.raises(SystemExit, match="metaworld"):
+    with pytest.raises(InvalidInputError, match="metaworld"):
         run_eval(main_eval_args(["--oracle", "--benchmark", "calvin"]))
-    with pytest.raises(SystemExit, match="--checkpoint is required"):
+    with pytest.raises(InvalidInputError, match="--checkpoint is required"):
         run_eval(main_eval_args(["--tasks", "reach-v3"]))
 
 
@@ -111,5 +113,56 @@ def test_the_views_an_evaluation_renders_are_the_trained_ones(tmp_path):
 
     expected = tuple(EpisodeStore.open(store).episode_meta(0).cameras)
     assert trained_cameras({"data": {"cameras": None, "store": str(store)}}) == expected
-    with pytest.raises(ValueError, match="which is not here"):
+    with pytest.raises(FileNotFoundError, match="which is not here"):
         trained_cameras({"data": {"cameras": None, "store": str(tmp_path / "gone")}})
+
+
+class _TowardsTheScene:
+    """A stateless planner: each sample's plan steps its hand 1 cm per waypoint towards the mean of
+    its own point cloud's points above the table (objects, fixtures, arm), from its own current
+    pose: it differs between episodes, and a batch answers as its samples would alone."""
+
+    def __call__(self, batch):
+        current = batch["gripper_history"][:, -1].numpy().astype("float64")
+        plans = []
+        for pose, pcd in zip(current, batch["pcd"].numpy()):
+            points = pcd[0].reshape(3, -1).T
+            points = points[np.isfinite(points).all(axis=1) & (points[:, 2] > 0.03)]
+            goal = points.mean(axis=0)
+            direction = (goal - pose[:3]) / max(1e-9, float(np.linalg.norm(goal - pose[:3])))
+            plans.append([np.concatenate([pose[:3] + 0.01 * (i + 1) * direction, pose[3:7], [1.0]])
+                          for i in range(4)])
+        return np.asarray(plans)
+
+
+def test_episodes_evaluated_in_lockstep_are_the_sequential_episodes():
+    """The same seeds, the same frames: with a planner that reads only its own sample, episodes
+    run three at a time (the last chunk partial) render exactly what they render one at a time,
+    and evaluate_task reports the same outcomes."""
+    pytest.importorskip("metaworld")
+    from patchalign.envs.metaworld.controller import PositionController
+    from patchalign.envs.metaworld.rollout import EnvConfig, RolloutConfig, _run, _run_batch, evaluate_task
+
+    config = RolloutConfig(nhist=3, horizon=4, replan_every=2, max_steps=12)
+    seeds = [11, 12, 13]
+    with EnvConfig().make("push-v3", max_steps=12) as env:
+        alone = [_run(env, _TowardsTheScene(), seed=s, config=config, controller=PositionController(),
+                      record_video=True) for s in seeds]
+    envs = [EnvConfig().make("push-v3", max_steps=12) for _ in seeds]
+    try:
+        together = _run_batch(envs, _TowardsTheScene(), seeds=seeds, config=config, controller=PositionController(),
+                              record=[True] * 3)
+    finally:
+        for e in envs:
+            e.close()
+    for a, b in zip(alone, together):
+        assert (a["seed"], a["steps"], a["predictions"]) == (b["seed"], b["steps"], b["predictions"])
+        np.testing.assert_array_equal(a["frames"], b["frames"])
+    assert not np.array_equal(alone[0]["frames"][-1], alone[1]["frames"][-1])  # the episodes differ
+
+    common = dict(episodes=4, seed=0, nhist=3, horizon=4, replan_every=2, max_steps=12)
+    one = evaluate_task(_TowardsTheScene, "push-v3", **common)
+    three = evaluate_task(_TowardsTheScene, "push-v3", batch_episodes=3, **common)
+    assert (one["seeds"], one["steps"], one["successes"]) == (three["seeds"], three["steps"], three["successes"])
+    with pytest.raises(ValueError, match="workers=1"):
+        evaluate_task(_TowardsTheScene, "push-v3", batch_episodes=2, workers=2, **common)

@@ -28,6 +28,7 @@ from typing import Any
 
 from patchalign.apps.arguments import natural_list, percent_list
 from patchalign.atomic import write_json_atomic
+from patchalign.envs.metaworld.evaluate import METAWORLD_BATCH_EPISODES
 from patchalign.errors import InvalidInputError, read_json_input
 from patchalign.precision import PRECISION_CHOICES
 
@@ -146,7 +147,7 @@ def run_curve(args: argparse.Namespace) -> int:
                     checkpoint, tasks=tasks, episodes=args.episodes, seeds=seeds, replan_every=None,
                     workers=args.workers, videos=0, video_dir=None, video_format="gif", device="cpu",
                     precision=args.precision, sampler=None, num_inference_steps=None, progress=False,
-                    max_steps=args.max_steps,
+                    max_steps=args.max_steps, batch_episodes=args.batch_episodes,
                 )
                 write_report(results, report_dir, title=f"{label}, step {step}")
             points.append({"step": step, "success": mean_success(results),
@@ -216,6 +217,8 @@ def register(subparsers) -> None:
     p.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
                    help="evaluation precision (default auto: bf16 where the device multiplies it natively, else fp32)")
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--batch-episodes", type=int, default=METAWORLD_BATCH_EPISODES,
+                   help="episodes run in lockstep, their plans predicted in one batch (1 = one at a time)")
     p.add_argument("--ceiling", help="a 'patchalign eval --oracle' results.json to draw as the ceiling")
     p.add_argument("--levels", type=percent_list, help="comma-separated success levels in %% (e.g. 30,40,50): report the first "
                    "checkpoint reaching each, with its step and training minutes")

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from patchalign.apps.arguments import natural_list
-from patchalign.envs.metaworld.evaluate import METAWORLD_EPISODES, evaluate_metaworld
+from patchalign.envs.metaworld.evaluate import METAWORLD_BATCH_EPISODES, METAWORLD_EPISODES, evaluate_metaworld
 from patchalign.errors import InputNotFoundError, InvalidInputError
 from patchalign.envs.predictors import CheckpointPredictor
 from patchalign.precision import PRECISION_CHOICES
@@ -127,7 +127,7 @@ def run_eval(args: argparse.Namespace) -> int:
             workers=args.workers, videos=args.videos, video_dir=out / "videos" if args.videos else None,
             video_format=args.video_format, device=args.device, precision=args.precision,
             sampler=args.sampler, num_inference_steps=args.num_inference_steps, max_steps=args.max_steps,
-            compile_policy=args.compile,
+            compile_policy=args.compile, batch_episodes=args.batch_episodes,
         )
     elif args.benchmark == "rlbench":
         from patchalign.envs.rlbench.evaluate import RLBenchEvalConfig, evaluate_rlbench
@@ -171,6 +171,9 @@ def register(subparsers) -> None:
     p.add_argument("--seeds", type=natural_list, default=[0], help="comma-separated evaluation seeds, e.g. 0,1,2")
     p.add_argument("--out", help="report folder (default: CKPT/eval_BENCHMARK)")
     p.add_argument("--workers", type=int, default=1, help="parallel rollout processes per task (Meta-World)")
+    p.add_argument("--batch-episodes", type=int, default=METAWORLD_BATCH_EPISODES,
+                   help=f"Meta-World: episodes run in lockstep with their plans predicted in one batch (default "
+                        f"{METAWORLD_BATCH_EPISODES}; 1 = one at a time; the oracle always runs one at a time)")
     p.add_argument("--replan-every", type=int, help="env steps between predictions (default: horizon/2)")
     p.add_argument("--videos", type=int, default=0, help="record this many episodes per task")
     p.add_argument("--video-format", choices=("gif", "mp4"), default="gif")

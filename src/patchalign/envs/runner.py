@@ -19,9 +19,9 @@ from typing import Protocol
 
 import numpy as np
 
-from patchalign.policy.closed_loop import Observation
+from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor, checked_predictions, concat_batches
 
-__all__ = ["ClosedLoopPolicy", "EpisodeResult", "StepOutcome", "run_closed_loop"]
+__all__ = ["ClosedLoopPolicy", "EpisodeResult", "StepOutcome", "run_closed_loop", "run_closed_loop_batch"]
 
 
 class ClosedLoopPolicy(Protocol):
@@ -90,3 +90,53 @@ def run_closed_loop(policy: ClosedLoopPolicy, step: StepFunction, first: Observa
             raise ValueError("a step that does not end the episode must return the next observation")
         obs = outcome.observation
     return EpisodeResult(False, max_steps, "max_steps")
+
+
+def run_closed_loop_batch(policies: list[ClosedLoop], steps: list[StepFunction], firsts: list[Observation],
+                          predictor: Predictor, *, max_steps: int) -> list[EpisodeResult]:
+    """Run several episodes in lockstep, their plans predicted together: one predictor call per
+    step on which any episode plans, with those episodes' observations as one batch.
+
+    Each episode is what :func:`run_closed_loop` runs (the same steps, the same end conditions);
+    only the planning is shared, which on a CPU makes a policy's prediction several times cheaper
+    per episode than alone (a denoising step at batch 1 is op-overhead bound). The plans are draws
+    of the same policy; the sampling noise of one episode then depends on which episodes plan
+    beside it, so per-episode outcomes differ from a sequential run's (both are reproducible).
+
+    Args:
+        policies: reset :class:`ClosedLoop` s, one per episode (their own predictor is not called).
+        steps, firsts: each episode's step function and first observation.
+        predictor: ``batch -> (B, L, 8)``, stateless across episodes (no ``bind_episode``).
+        max_steps: the most poses executed per episode.
+
+    Returns:
+        one :class:`EpisodeResult` per episode, in order.
+    """
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
+    if not len(policies) == len(steps) == len(firsts):
+        raise ValueError(f"one policy, step function and first observation per episode, got "
+                         f"{len(policies)}, {len(steps)} and {len(firsts)}")
+    observations: list[Observation | None] = list(firsts)
+    results: list[EpisodeResult | None] = [None] * len(policies)
+    for count in range(1, max_steps + 1):
+        active = [i for i, r in enumerate(results) if r is None]
+        if not active:
+            break
+        requests = [(i, batch) for i in active if (batch := policies[i].observe(observations[i])) is not None]
+        if requests:
+            plans = checked_predictions(predictor, concat_batches([b for _, b in requests]), len(requests),
+                                        horizon=policies[requests[0][0]].horizon)
+            for (i, _), plan in zip(requests, plans):
+                policies[i].accept_plan(plan)
+        for i in active:
+            outcome = steps[i](policies[i].next_pose(), policies[i].needs_images)
+            if outcome.success:
+                results[i] = EpisodeResult(True, count, "success")
+            elif outcome.done:
+                results[i] = EpisodeResult(False, count, outcome.reason or "done")
+            elif outcome.observation is None:
+                raise ValueError("a step that does not end the episode must return the next observation")
+            else:
+                observations[i] = outcome.observation
+    return [r if r is not None else EpisodeResult(False, max_steps, "max_steps") for r in results]

@@ -29,8 +29,8 @@ import numpy as np
 
 Predictor = Callable[[dict[str, Any]], Any]
 
-__all__ = ["ClosedLoop", "Observation", "PoseHistory", "Predictor", "checked_prediction", "observation_batch",
-           "reset_predictor"]
+__all__ = ["ClosedLoop", "Observation", "PoseHistory", "Predictor", "checked_prediction", "checked_predictions",
+           "concat_batches", "observation_batch", "reset_predictor"]
 
 
 @dataclass(frozen=True)
@@ -125,6 +125,18 @@ def observation_batch(obs: Observation, history: np.ndarray, *, device: str = "c
     }
 
 
+def concat_batches(batches: list[dict[str, Any]]) -> dict[str, Any]:
+    """One batch of several :func:`observation_batch` results: tensors concatenated along B, lists
+    joined. The observations must share their camera count and image size."""
+    import torch
+
+    out: dict[str, Any] = {}
+    for key in batches[0]:
+        values = [b[key] for b in batches]
+        out[key] = torch.cat(values) if isinstance(values[0], torch.Tensor) else [v for b in values for v in b]
+    return out
+
+
 def reset_predictor(predictor: Any) -> None:
     """Call ``predictor.reset()`` when it has one."""
     reset = getattr(predictor, "reset", None)
@@ -148,15 +160,26 @@ def checked_prediction(predictor: Predictor, batch: dict[str, Any], *, horizon: 
         ValueError: wrong shape, NaN/inf, a non-unit quaternion or openness
             outside [0, 1].
     """
+    return checked_predictions(predictor, batch, 1, horizon=horizon)[0]
+
+
+def checked_predictions(predictor: Predictor, batch: dict[str, Any], count: int, *,
+                        horizon: int | None = None) -> list[np.ndarray]:
+    """:func:`checked_prediction` for a batch of ``count`` samples: ``count`` ``(L, 8)`` plans."""
     out = predictor(batch)
     if hasattr(out, "detach"):
         out = out.detach().float().cpu().numpy()
     arr = np.asarray(out, dtype=np.float64)
-    if arr.ndim != 3 or arr.shape[0] != 1 or arr.shape[2] != 8 or arr.shape[1] < 1:
-        raise ValueError(f"predictor must return (1, L, 8) poses [xyz, quaternion xyzw, openness], got shape {arr.shape}")
+    if arr.ndim != 3 or arr.shape[0] != count or arr.shape[2] != 8 or arr.shape[1] < 1:
+        raise ValueError(f"predictor must return ({count}, L, 8) poses [xyz, quaternion xyzw, openness], "
+                         f"got shape {arr.shape}")
     if horizon is not None and arr.shape[1] != horizon:
         raise ValueError(f"predictor returned L={arr.shape[1]} poses, expected {horizon}")
-    poses = arr[0]
+    return [_valid_plan(poses) for poses in arr]
+
+
+def _valid_plan(poses: np.ndarray) -> np.ndarray:
+    """``(L, 8)`` poses checked and with renormalised quaternions (see :func:`checked_prediction`)."""
     if not np.isfinite(poses).all():
         raise ValueError("predictor returned NaN or inf")
     norms = np.linalg.norm(poses[:, 3:7], axis=1)
@@ -229,16 +252,37 @@ class ClosedLoop:
 
         Every call records ``obs.pose`` in the history, so call it once per executed step.
         """
+        batch = self.observe(obs)
+        if batch is not None:
+            self.accept_plan(checked_prediction(self.predictor, batch, horizon=self.horizon))
+        return self.next_pose()
+
+    # The three parts of select_action, for a runner that plans many episodes in one predictor
+    # call (envs.runner.run_closed_loop_batch): observe each, predict the batch, accept each plan.
+    def observe(self, obs: Observation) -> dict[str, Any] | None:
+        """Record ``obs.pose``; the one-sample batch to plan from when the queue is empty, else None."""
         if self._history is None:
             self._history = PoseHistory(self.nhist, obs.pose)
         else:
             self._history.push(obs.pose)
+        if self._queue:
+            return None
+        return observation_batch(obs, self._history.array(), device=self.device, image_size=self.image_size)
+
+    def accept_plan(self, plan: np.ndarray) -> None:
+        """Queue a checked ``(L, 8)`` plan (from :func:`checked_prediction(s) <checked_predictions>`)."""
+        if self._queue:
+            raise RuntimeError("a plan was accepted while the previous one still has poses queued")
+        if self.horizon is not None and len(plan) != self.horizon:
+            raise ValueError(f"a plan of {len(plan)} poses, expected {self.horizon}")
+        self.predictions += 1
+        self.last_plan = plan
+        count = self.replan_every or len(plan) * self.steps_per_waypoint
+        count = min(count, len(plan) * self.steps_per_waypoint)
+        self._queue.extend(plan[i // self.steps_per_waypoint] for i in range(count))
+
+    def next_pose(self) -> np.ndarray:
+        """The next queued pose ``(8,)`` (after :meth:`observe` and, if it asked, :meth:`accept_plan`)."""
         if not self._queue:
-            batch = observation_batch(obs, self._history.array(), device=self.device, image_size=self.image_size)
-            plan = checked_prediction(self.predictor, batch, horizon=self.horizon)
-            self.predictions += 1
-            self.last_plan = plan
-            count = self.replan_every or len(plan) * self.steps_per_waypoint
-            count = min(count, len(plan) * self.steps_per_waypoint)
-            self._queue.extend(plan[i // self.steps_per_waypoint] for i in range(count))
+            raise RuntimeError("no pose queued: observe() asked for a plan that was not accepted")
         return self._queue.popleft().copy()

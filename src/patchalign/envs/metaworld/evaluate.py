@@ -22,6 +22,10 @@ log = logging.getLogger(__name__)
 
 # 3D Diffusion Policy's Meta-World protocol: 20 test episodes per task and seed.
 METAWORLD_EPISODES = 20
+# Episodes run in lockstep with their plans predicted in one batch (a checkpoint's evaluation;
+# the oracle runs one at a time): on a CPU a prediction at batch 1 is op-overhead bound, and ten
+# episodes cost a few times one episode's policy time (docs/experiments/speed-metaworld-eval-batching.md).
+METAWORLD_BATCH_EPISODES = 10
 
 
 def trained_cameras(train_config: dict[str, Any]) -> tuple[str, ...]:
@@ -58,12 +62,17 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
                        video_format: str, device: str, precision: str, sampler: str | None,
                        num_inference_steps: int | None, progress: bool = True,
                        max_steps: int | None = None, compile_policy: bool = False,
-                       oracle_config: dict[str, Any] | None = None) -> dict[str, Any]:
+                       oracle_config: dict[str, Any] | None = None,
+                       batch_episodes: int = METAWORLD_BATCH_EPISODES) -> dict[str, Any]:
     """Success of a checkpoint on Meta-World tasks; results in the report format.
 
     With ``checkpoint=None`` and ``oracle_config`` (a train config dict, e.g. a preset's), the
     closed-loop ceiling is evaluated instead: :class:`~patchalign.envs.metaworld.oracle.ExpertOracle`
     returning that config's training target, through the same rollout and report.
+
+    ``batch_episodes``: a checkpoint's episodes run that many at a time in lockstep, their plans
+    predicted in one batch (``rollout.evaluate_task``); the oracle and ``workers > 1`` run one
+    episode at a time per process.
     """
     from patchalign.envs.metaworld.rollout import evaluate_task
     from patchalign.envs.metaworld.tasks import validate_task
@@ -79,6 +88,9 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
     horizon, replan, target = settings.horizon, settings.replan_every, settings.target
     meta: dict[str, Any] = {"horizon": horizon, "replan_every": replan, "cameras": list(settings.env_config.cameras),
                             "trajectory_target": target, "gripper": settings.controller.gripper}
+    if oracle_config is not None or workers > 1:
+        batch_episodes = 1
+    meta["batch_episodes"] = batch_episodes
     if oracle_config is None:
         from patchalign.precision import resolve_precision
 
@@ -106,7 +118,7 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
                 nhist=settings.nhist, horizon=horizon, replan_every=replan, workers=workers,
                 videos=videos if seed == seeds[0] else 0, video_dir=video_dir, video_format=video_format,
                 env_config=settings.env_config, device=device, progress=progress, controller=settings.controller,
-                **({"max_steps": max_steps} if max_steps else {}),
+                batch_episodes=batch_episodes, **({"max_steps": max_steps} if max_steps else {}),
             )
             if oracle_config is not None:
                 # The ceiling cannot beat the expert it rolls forward: its own success on the

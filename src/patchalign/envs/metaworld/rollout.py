@@ -23,6 +23,7 @@ demonstration seeds.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -38,7 +39,7 @@ from patchalign.envs.metaworld.defaults import DEFAULT_CAMERAS, DEFAULT_IMAGE_SI
 from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
 from patchalign.envs.metaworld.seeds import episode_seed
 from patchalign.envs.metaworld.tasks import region_floor, validate_task
-from patchalign.envs.runner import StepOutcome, run_closed_loop
+from patchalign.envs.runner import EpisodeResult, StepOutcome, run_closed_loop, run_closed_loop_batch
 from patchalign.errors import InvalidInputError
 from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
@@ -171,44 +172,70 @@ def _run(
     controller: PositionController,
     record_video: bool,
 ) -> dict[str, Any]:
-    policy = ClosedLoop(predictor, nhist=config.nhist, horizon=config.horizon, replan_every=config.replan_every,
-                        steps_per_waypoint=config.steps_per_waypoint, device=config.device)
-    policy.reset()
-    obs = env.reset(seed=seed)
-    executed: list[np.ndarray] = []
-    bind = getattr(predictor, "bind_episode", None)
-    if callable(bind):
-        # A privileged predictor (the closed-loop ceiling, .oracle) follows the episode itself.
-        bind(env, executed)
-    frames = [obs["rgb"][0].transpose(1, 2, 0)] if record_video else []
+    episode = _Episode(env, predictor, seed=seed, config=config, controller=controller, record_video=record_video)
+    return episode.result(run_closed_loop(episode.policy, episode.step, episode.first, max_steps=episode.max_steps))
 
-    floor = region_floor(env.task)
 
-    def observation(raw: dict[str, np.ndarray]) -> Observation:
+def _run_batch(envs: list[MetaWorldEnv], predictor: Predictor, *, seeds: list[int], config: RolloutConfig,
+               controller: PositionController, record: list[bool]) -> list[dict[str, Any]]:
+    """One episode per env, in lockstep, their plans predicted in one batch (run_closed_loop_batch)."""
+    episodes = [_Episode(env, predictor, seed=seed, config=config, controller=controller, record_video=rec)
+                for env, seed, rec in zip(envs, seeds, record)]
+    outcomes = run_closed_loop_batch([e.policy for e in episodes], [e.step for e in episodes],
+                                     [e.first for e in episodes], predictor, max_steps=episodes[0].max_steps)
+    return [e.result(o) for e, o in zip(episodes, outcomes)]
+
+
+class _Episode:
+    """One reset episode of ``env``: its closed-loop policy, step function and first observation,
+    and the result dict of its outcome (what :func:`run_episode` returns)."""
+
+    def __init__(self, env: MetaWorldEnv, predictor: Predictor, *, seed: int, config: RolloutConfig,
+                 controller: PositionController, record_video: bool) -> None:
+        self.env, self.seed, self.record_video = env, int(seed), record_video
+        self.policy = ClosedLoop(predictor, nhist=config.nhist, horizon=config.horizon,
+                                 replan_every=config.replan_every, steps_per_waypoint=config.steps_per_waypoint,
+                                 device=config.device)
+        self.policy.reset()
+        self.max_steps = min(config.max_steps, env.max_steps)
+        self.controller = controller
+        obs = env.reset(seed=seed)
+        self.executed: list[np.ndarray] = []
+        bind = getattr(predictor, "bind_episode", None)
+        if callable(bind):
+            # A privileged predictor (the closed-loop ceiling, .oracle) follows the episode itself.
+            bind(env, self.executed)
+        self.frames = [obs["rgb"][0].transpose(1, 2, 0)] if record_video else []
+        self.floor = region_floor(env.task)
+        self.first = self.observation(obs)
+
+    def observation(self, raw: dict[str, np.ndarray]) -> Observation:
+        env = self.env
         return Observation(pose=raw["proprio"], instruction=env.instruction, task=env.task,
-                           rgb=raw.get("rgb"), pcd=raw.get("pcd"), region_floor=floor)
+                           rgb=raw.get("rgb"), pcd=raw.get("pcd"), region_floor=self.floor)
 
-    def step(pose: np.ndarray, images: bool) -> StepOutcome:
-        action = controller(env.tcp_setpoint, pose[:3], pose[7])
+    def step(self, pose: np.ndarray, images: bool) -> StepOutcome:
+        env = self.env
+        action = self.controller(env.tcp_setpoint, pose[:3], pose[7])
         # Render only what the predictor (next plan) or the video will see.
-        raw, _, success, truncated = env.step(action, render=record_video or images)
-        executed.append(action)
-        if record_video:
-            frames.append(raw["rgb"][0].transpose(1, 2, 0))
-        return StepOutcome(observation(raw), success=bool(success), done=bool(truncated), reason="truncated")
+        raw, _, success, truncated = env.step(action, render=self.record_video or images)
+        self.executed.append(action)
+        if self.record_video:
+            self.frames.append(raw["rgb"][0].transpose(1, 2, 0))
+        return StepOutcome(self.observation(raw), success=bool(success), done=bool(truncated), reason="truncated")
 
-    outcome = run_closed_loop(policy, step, observation(obs), max_steps=min(config.max_steps, env.max_steps))
-    result: dict[str, Any] = {
-        "task": env.task,
-        "seed": int(seed),
-        "success": outcome.success,
-        "steps": outcome.steps,
-        "success_step": outcome.steps - 1 if outcome.success else None,
-        "predictions": policy.predictions,
-    }
-    if record_video:
-        result["frames"] = np.stack(frames)
-    return result
+    def result(self, outcome: EpisodeResult) -> dict[str, Any]:
+        result: dict[str, Any] = {
+            "task": self.env.task,
+            "seed": self.seed,
+            "success": outcome.success,
+            "steps": outcome.steps,
+            "success_step": outcome.steps - 1 if outcome.success else None,
+            "predictions": self.policy.predictions,
+        }
+        if self.record_video:
+            result["frames"] = np.stack(self.frames)
+        return result
 
 
 # ------------------------------------------------------------------ evaluation
@@ -249,6 +276,7 @@ def evaluate_task(
     device: str = "cpu",
     torch_threads: int | None = 1,
     progress: bool = False,
+    batch_episodes: int = 1,
 ) -> dict[str, Any]:
     """Success rate of a predictor on ``episodes`` evaluation episodes of one task.
 
@@ -272,6 +300,10 @@ def evaluate_task(
         torch_threads: ``torch.set_num_threads`` in each worker process
             (None leaves torch's default).
         progress: show a progress bar.
+        batch_episodes: run this many episodes in lockstep (one env each) with their plans
+            predicted in one batch (:func:`~patchalign.envs.runner.run_closed_loop_batch`): the
+            same episodes, several times less policy time per episode on a CPU. Needs
+            ``workers == 1`` and a predictor that takes a batch (not the oracle).
 
     Returns:
         :meth:`TaskEvaluation.to_dict`: task, episodes, successes,
@@ -284,6 +316,10 @@ def evaluate_task(
         raise InvalidInputError(f"workers must be a positive int, got {workers!r}")
     if videos and video_dir is None:
         raise InvalidInputError("videos > 0 needs a video_dir")
+    if isinstance(batch_episodes, bool) or not isinstance(batch_episodes, int) or batch_episodes < 1:
+        raise InvalidInputError(f"batch_episodes must be a positive int, got {batch_episodes!r}")
+    if batch_episodes > 1 and workers > 1:
+        raise InvalidInputError("batch_episodes > 1 runs the episodes in this process: use workers=1")
     if video_format not in ("gif", "mp4"):
         raise InvalidInputError(f"video_format must be 'gif' or 'mp4', got {video_format!r}")
     # Validated once, here, rather than in every worker.
@@ -294,7 +330,7 @@ def evaluate_task(
     seeds = [episode_seed("eval", seed, i) for i in range(episodes)]
     record = [i < videos for i in range(episodes)]
     if workers == 1:
-        results = _evaluate_here(predictor_factory, job, seeds, record, progress)
+        results = _evaluate_here(predictor_factory, job, seeds, record, progress, batch_episodes)
     else:
         results = _evaluate_in_workers(predictor_factory, job, seeds, record, workers, torch_threads, progress)
     paths = _save_videos(results, task, video_dir, video_format) if videos else []
@@ -334,14 +370,25 @@ def _progress(total: int, task: str, enabled: bool) -> Any:
 
 
 def _evaluate_here(
-    factory: Callable[[], Predictor], job: _EpisodeJob, seeds: list[int], record: list[bool], progress: bool
+    factory: Callable[[], Predictor], job: _EpisodeJob, seeds: list[int], record: list[bool], progress: bool,
+    batch_episodes: int = 1,
 ) -> list[dict[str, Any]]:
     predictor = factory()
-    results = []
-    with job.env_config.make(job.task, max_steps=job.config.max_steps) as env, _progress(len(seeds), job.task, progress) as bar:
-        for env_seed, rec in zip(seeds, record):
-            results.append(job.run(env, predictor, env_seed, rec))
-            bar.update(1)
+    if batch_episodes > 1 and callable(getattr(predictor, "bind_episode", None)):
+        raise InvalidInputError("the oracle follows one episode at a time: evaluate it with batch_episodes=1")
+    results: list[dict[str, Any]] = []
+    size = min(batch_episodes, len(seeds))
+    with contextlib.ExitStack() as stack, _progress(len(seeds), job.task, progress) as bar:
+        envs = [stack.enter_context(job.env_config.make(job.task, max_steps=job.config.max_steps))
+                for _ in range(size)]
+        for start in range(0, len(seeds), size):
+            chunk, recs = seeds[start:start + size], record[start:start + size]
+            if size == 1:
+                results.append(job.run(envs[0], predictor, chunk[0], recs[0]))
+            else:
+                results.extend(_run_batch(envs[:len(chunk)], predictor, seeds=chunk, config=job.config,
+                                          controller=job.controller, record=recs))
+            bar.update(len(chunk))
             bar.set_postfix(success=sum(r["success"] for r in results))
     return results
 
