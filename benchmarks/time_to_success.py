@@ -146,7 +146,8 @@ def evaluate_all(args: argparse.Namespace, runs: dict[str, Path]) -> dict[str, d
         out = args.out / "curves" / name
         argv = [sys.executable, "-m", "patchalign", "curve", "--runs", str(run_dir), "--tasks", args.tasks,
                 "--episodes", str(args.episodes), "--seeds", args.eval_seeds, "--max-steps",
-                str(args.max_episode_steps), "--levels", args.levels, "--out", str(out)]
+                str(args.max_episode_steps), "--levels", args.levels, "--out", str(out),
+                "--batch-episodes", str(args.batch_episodes)]
         if args.eval_steps:
             argv += ["--steps", args.eval_steps]
         if args.ceiling:
@@ -235,6 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-steps", help="comma-separated checkpoint steps to evaluate (default: every checkpoint)")
     p.add_argument("--max-episode-steps", type=int, default=300)
     p.add_argument("--levels", default="30,40,50", help="comma-separated success levels in %%")
+    p.add_argument("--batch-episodes", type=int, default=10, help="episodes in lockstep per predictor call")
     p.add_argument("--ceiling", type=Path, help="a 'patchalign eval --oracle' results.json for the curves")
     p.add_argument("--jobs", type=int, default=2, help="processes at a time (one torch thread each)")
     args = p.parse_args(argv)

@@ -50,3 +50,16 @@ def test_demo_runs_within_its_budget(tmp_path):
         summary = json.loads((run / "train_summary.json").read_text())
         assert summary["step"] <= summary["schedule_end"] <= MAX_STEPS, summary
     assert wall < 1.1 * budget_minutes * 60 + 30, wall  # + the interpreter's own start
+
+
+def test_the_evaluation_plan_scales_one_lockstep_batch_to_every_batch_and_the_full_limit():
+    from patchalign.apps.demo import EPISODE_STEPS, EVAL_MARGIN, planned_eval_seconds
+    from patchalign.envs.metaworld.evaluate import METAWORLD_BATCH_EPISODES
+
+    # 20 episodes per task in batches of 10: two batches per task, each the whole step limit.
+    assert METAWORLD_BATCH_EPISODES == 10
+    planned = planned_eval_seconds(probe_s=12.0, probe_steps=60, tasks=2, episodes=20)
+    assert planned == pytest.approx(EVAL_MARGIN * 12.0 * EPISODE_STEPS / 60 * 2 * 2)
+    # a partial last batch still costs a batch
+    assert planned_eval_seconds(12.0, 60, 1, 11) == planned_eval_seconds(12.0, 60, 1, 20)
+    assert planned_eval_seconds(12.0, 60, 1, 10) == pytest.approx(planned_eval_seconds(12.0, 60, 1, 20) / 2)

@@ -49,6 +49,8 @@ WHY_THESE_TASKS = ("push-wall and coffee-push hinge on an object's exact positio
 # The experts finish these tasks in 57-91 steps; RESULTS.md evaluates the medium tasks with this
 # limit (every success of the closed-loop ceiling came within 240 steps).
 EPISODE_STEPS = 300
+# Steps of the evaluation probe (one lockstep batch of an untrained policy), scaled to EPISODE_STEPS.
+PROBE_STEPS = 60
 # Time outside the trainer's own budget clock: process start, imports, building the policy
 # and the data loader, the final validation and checkpoint, the report.
 STARTUP_SECONDS = 90.0
@@ -68,23 +70,37 @@ def _ensure_rendering() -> None:
 
 
 def _evaluate(checkpoint: Path | None, tasks: list[str], episodes: int, seed: int, workers: int, videos: int,
-              video_dir: Path | None) -> dict:
+              video_dir: Path | None, max_steps: int = EPISODE_STEPS) -> dict:
     from patchalign.envs.metaworld.evaluate import evaluate_metaworld
 
     return evaluate_metaworld(
         checkpoint, tasks=tasks, episodes=episodes, seeds=[seed], replan_every=None, workers=workers,
         videos=videos, video_dir=video_dir, video_format="gif", device="cpu", precision="auto", sampler=None,
-        num_inference_steps=None, max_steps=EPISODE_STEPS, progress=False,
+        num_inference_steps=None, max_steps=max_steps, progress=False,
     )
 
 
-def probe_episode_seconds(out: Path, task: str, seed: int, overrides: list[str]) -> float:
-    """Wall time of one evaluation episode of an untrained PatchAlign policy on ``task``.
+def planned_eval_seconds(probe_s: float, probe_steps: int, tasks: int, episodes: int) -> float:
+    """Worst-case evaluation time of one variant from a probe of one lockstep batch.
 
-    An untrained policy does not succeed, so its episode runs the full step limit: the worst
-    case of a trained one, measured on this machine under its current load, one thread.
+    ``probe_s`` is the wall time of :data:`METAWORLD_BATCH_EPISODES` (or ``episodes``, if fewer)
+    untrained episodes run in lockstep for ``probe_steps`` steps; every batch of every task is
+    planned to run the whole :data:`EPISODE_STEPS` (an untrained policy never succeeds: the worst
+    case of a trained one).
+    """
+    from patchalign.envs.metaworld.evaluate import METAWORLD_BATCH_EPISODES
+
+    batches = -(-episodes // METAWORLD_BATCH_EPISODES)
+    return EVAL_MARGIN * probe_s * (EPISODE_STEPS / probe_steps) * batches * tasks
+
+
+def probe_eval_seconds(out: Path, task: str, seed: int, overrides: list[str], episodes: int) -> float:
+    """Wall time of one lockstep batch of evaluation episodes of an untrained PatchAlign policy on
+    ``task``, :data:`PROBE_STEPS` steps long, measured on this machine under its current load.
     """
     import torch
+
+    from patchalign.envs.metaworld.evaluate import METAWORLD_BATCH_EPISODES
 
     from patchalign.policy.modeling import PatchAlignPolicy
     from patchalign.train.checkpoint import is_policy_folder
@@ -96,7 +112,9 @@ def probe_episode_seconds(out: Path, task: str, seed: int, overrides: list[str])
     if not is_policy_folder(folder):
         PatchAlignPolicy(model).save_pretrained(folder)
     tic = time.monotonic()
-    _evaluate(folder, [task], 1, seed + 10_000, 1, 0, None)  # a seed the evaluations never use
+    # A seed the evaluations never use.
+    _evaluate(folder, [task], min(episodes, METAWORLD_BATCH_EPISODES), seed + 10_000, 1, 0, None,
+              max_steps=PROBE_STEPS)
     return time.monotonic() - tic
 
 
@@ -196,11 +214,11 @@ def run_demo(args: argparse.Namespace) -> int:
     # collapse (docs/experiments/speed-train-step-presets.md); two variants then train side by
     # side, one core each.
     parallel = len(variants) > 1 and (os.cpu_count() or 1) >= 2 and not args.sequential
-    episode_s = probe_episode_seconds(out, tasks[0], args.seed, args.set or [])
-    eval_s = EVAL_MARGIN * episode_s * len(tasks) * args.episodes
+    probe_s = probe_eval_seconds(out, tasks[0], args.seed, args.set or [], args.episodes)
+    eval_s = planned_eval_seconds(probe_s, PROBE_STEPS, len(tasks), args.episodes)
     train_minutes = plan_training_minutes(budget, time.monotonic() - started, eval_s, len(variants), parallel)
-    print(f"budget: {args.budget_minutes:.0f} min total; an evaluation episode takes up to {episode_s:.0f} s here "
-          f"({EPISODE_STEPS} steps), so {len(tasks)} tasks x {args.episodes} episodes plan {eval_s / 60:.1f} min per "
+    print(f"budget: {args.budget_minutes:.0f} min total; {len(tasks)} tasks x {args.episodes} episodes "
+          f"({EPISODE_STEPS}-step limit, episodes in lockstep) plan up to {eval_s / 60:.1f} min per "
           f"variant; {train_minutes:.1f} min of training per variant, "
           f"{'the variants side by side, one thread each' if parallel else 'one variant after the other'}")
     overrides = ['schedule_horizon="budget"', f"max_steps={MAX_STEPS}"]
