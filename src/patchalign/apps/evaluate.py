@@ -28,7 +28,7 @@ from patchalign.train.checkpoint import policy_folder, train_config_of
 log = logging.getLogger(__name__)
 
 
-def _oracle_train_config(args: argparse.Namespace) -> dict[str, Any]:
+def _oracle_train_config(args: argparse.Namespace, default_preset: str = "metaworld_cpu") -> dict[str, Any]:
     from patchalign.train.config import TrainConfig, apply_overrides, load_preset
 
     if args.preset and args.config:
@@ -36,7 +36,7 @@ def _oracle_train_config(args: argparse.Namespace) -> dict[str, Any]:
     if args.config:
         config = TrainConfig.load(args.config)
     else:
-        config = load_preset(args.preset or "metaworld_cpu")
+        config = load_preset(args.preset or default_preset)
     if args.set:
         config = apply_overrides(config, args.set)
     return config.to_dict()
@@ -58,7 +58,7 @@ def _calvin_instructions(args: argparse.Namespace, train_config: dict[str, Any])
     return instructions
 
 
-def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path, tasks: list[str], seeds: list[int]) -> dict[str, Any]:
+def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path | None, tasks: list[str], seeds: list[int]) -> dict[str, Any]:
     from patchalign.envs.calvin.evaluate import (
         CalvinEvalConfig,
         evaluate_calvin,
@@ -68,7 +68,7 @@ def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path, tasks: list[str
     )
 
     validate_dataset_dir(args.dataset_dir)  # before minutes of CALVIN's sequence search
-    cfg = train_config_of(folder)
+    cfg = train_config_of(folder) if folder is not None else _oracle_train_config(args, default_preset="calvin")
     model = cfg["model"]
     chains = args.calvin_protocol == "chains"
     trials = {"trials_per_task": args.episodes} if args.episodes and not chains else {}
@@ -79,21 +79,39 @@ def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path, tasks: list[str
                               instructions=_calvin_instructions(args, cfg), dataset_dir=args.dataset_dir)
     if not chains:
         config.require_instructions(config.task_ids)
-    predictor = CheckpointPredictor(str(folder), device=args.device, precision=args.precision,
-                                    sampler=args.sampler, num_inference_steps=args.num_inference_steps,
-                                    compile_policy=args.compile)
-    if chains:
-        return evaluate_calvin_chains(predictor, config, num_sequences=args.episodes or 1000, seeds=seeds,
-                                      checkpoint=str(folder))
-    initial_states = None
-    if args.initial_states == "store":
-        from patchalign.data import EpisodeStore
+    if folder is None:
+        from patchalign.envs.calvin.oracle import CalvinExpertOracle
+        from patchalign.train.config import TrainConfig
+        from patchalign.train.feature_cache import sampler_config_for
 
-        store = cfg.get("data", {}).get("store")
-        if not store or not Path(store).exists():
-            raise SystemExit(f"--initial-states store: the checkpoint's training store {store!r} is not here")
-        initial_states = initial_states_from_store(EpisodeStore.open(store), list(config.task_ids), config.trials_per_task)
-    return evaluate_calvin(predictor, config, initial_states=initial_states, seeds=seeds, checkpoint=str(folder))
+        sampler = sampler_config_for(TrainConfig.from_dict(cfg))
+        predictor = CalvinExpertOracle(sampler, max_steps=config.max_steps)
+        checkpoint = "oracle"
+    else:
+        predictor = CheckpointPredictor(str(folder), device=args.device, precision=args.precision,
+                                        sampler=args.sampler, num_inference_steps=args.num_inference_steps,
+                                        compile_policy=args.compile)
+        checkpoint = str(folder)
+    if chains:
+        results = evaluate_calvin_chains(predictor, config, num_sequences=args.episodes or 1000, seeds=seeds,
+                                         checkpoint=checkpoint)
+    else:
+        initial_states = None
+        if args.initial_states == "store":
+            from patchalign.data import EpisodeStore
+
+            store = cfg.get("data", {}).get("store")
+            if not store or not Path(store).exists():
+                raise SystemExit(f"--initial-states store: the training store {store!r} is not here")
+            initial_states = initial_states_from_store(EpisodeStore.open(store), list(config.task_ids),
+                                                       config.trials_per_task)
+        results = evaluate_calvin(predictor, config, initial_states=initial_states, seeds=seeds, checkpoint=checkpoint)
+    if folder is None:
+        results["meta"].update(predictor="oracle", horizon=predictor.sampler.horizon,
+                               trajectory_to_keyframe=predictor.sampler.trajectory_to_keyframe,
+                               trajectory_target=predictor.sampler.trajectory_target,
+                               preset=args.config or args.preset or "calvin", branch_steps=predictor.branch_steps)
+    return results
 
 
 def run_eval(args: argparse.Namespace) -> int:
@@ -104,10 +122,10 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.oracle:
         if args.checkpoint:
             raise SystemExit("--oracle evaluates the expert's training target: give no --checkpoint")
-        if args.benchmark != "metaworld":
-            raise SystemExit("--oracle is available for --benchmark metaworld (it needs the scripted experts)")
+        if args.benchmark not in ("metaworld", "calvin"):
+            raise SystemExit("--oracle is available for --benchmark metaworld and calvin (it needs the scripted experts)")
         folder = None
-        out = Path(args.out or "eval_metaworld_oracle")
+        out = Path(args.out or f"eval_{args.benchmark}_oracle")
     else:
         if not args.checkpoint:
             raise SystemExit("--checkpoint is required (or --oracle for the closed-loop ceiling)")
@@ -153,10 +171,11 @@ def register(subparsers) -> None:
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", help="run folder or checkpoint folder")
     p.add_argument("--oracle", action="store_true",
-                   help="Meta-World: evaluate the closed-loop ceiling instead of a checkpoint: a perfect learner "
-                        "of the training target of --preset/--config (the scripted expert rolled forward in a "
-                        "branch of the simulation at every replan)")
-    p.add_argument("--preset", help="--oracle: the preset whose training target is evaluated (default metaworld_cpu)")
+                   help="Meta-World, CALVIN: evaluate the closed-loop ceiling instead of a checkpoint: a perfect "
+                        "learner of the training target of --preset/--config (the scripted expert rolled forward in "
+                        "a branch of the simulation at every plan), on the same trials, through the same execution")
+    p.add_argument("--preset", help="--oracle: the preset whose training target is evaluated (default metaworld_cpu; "
+                                    "CALVIN: calvin)")
     p.add_argument("--config", help="--oracle: a train config JSON instead of a preset")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="--oracle: override a field of the preset (repeatable)")

@@ -204,10 +204,7 @@ class EpisodeDataset(Dataset):
         cfg = self.config
         if cfg.mode == "keypose":
             return low["action"][target][None].copy()
-        if cfg.trajectory_to_keyframe:
-            end = _next_keyframe(meta, t)
-            return resample_path(low["proprio"][t : end + 1], cfg.horizon)
-        return trajectory_target(low, t, cfg.horizon, cfg.trajectory_target)
+        return trajectory_mode_target(low, meta.keyframes, t, cfg)
 
     def _check_batchable(self) -> None:
         # Samples of different camera counts or image sizes cannot be stacked
@@ -247,12 +244,33 @@ def _sample_frames(meta: EpisodeMeta, cfg: SamplerConfig) -> list[tuple[int, int
     return pairs
 
 
-def _next_keyframe(meta: EpisodeMeta, t: int) -> int:
+def trajectory_mode_target(low: dict[str, np.ndarray], keyframes: Sequence[int] | None, t: int,
+                           config: SamplerConfig) -> np.ndarray:
+    """The trajectory-mode target of frame ``t`` of an episode (the rule the trainer and the
+    closed-loop ceilings share).
+
+    Args:
+        low: ``proprio (T, 8)`` and ``action (T, 8)`` of the episode.
+        keyframes: its keyframes (``None``: every frame).
+        t: the current frame.
+        config: ``horizon``, ``trajectory_to_keyframe`` and ``trajectory_target`` are read.
+
+    Returns:
+        ``(L, 8)`` float32: with ``trajectory_to_keyframe`` the path from frame t to the next
+        keyframe resampled to L points (:func:`resample_path`), else :func:`trajectory_target`.
+    """
+    if config.trajectory_to_keyframe:
+        end = _next_keyframe(keyframes, low["proprio"].shape[0], t)
+        return resample_path(low["proprio"][t : end + 1], config.horizon)
+    return trajectory_target(low, t, config.horizon, config.trajectory_target)
+
+
+def _next_keyframe(keyframes: Sequence[int] | None, num_frames: int, t: int) -> int:
     """The first keyframe after t (every frame when keyframes is None), else the last frame."""
-    if meta.keyframes is None:
-        return min(t + 1, meta.num_frames - 1)
-    later = [k for k in meta.keyframes if k > t]
-    return later[0] if later else meta.num_frames - 1
+    if keyframes is None:
+        return min(t + 1, num_frames - 1)
+    later = [k for k in keyframes if k > t]
+    return int(later[0]) if later else num_frames - 1
 
 
 def history_window(proprio: np.ndarray, t: int, nhist: int) -> np.ndarray:

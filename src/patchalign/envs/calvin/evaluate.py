@@ -59,6 +59,7 @@ from patchalign.envs.calvin.format import (
     resolve_tasks,
     robot_obs_to_pose,
 )
+from patchalign.envs.calvin.sim import static_camera_of  # noqa: F401 (re-exported)
 from patchalign.envs.runner import StepOutcome, run_closed_loop
 from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
@@ -75,6 +76,7 @@ __all__ = [
     "SubtaskOutcome",
     "calvin_observation",
     "calvin_sequences",
+    "calvin_trial_conditions",
     "calvin_validation_instructions",
     "evaluate_calvin",
     "evaluate_calvin_chains",
@@ -269,17 +271,6 @@ def calvin_validation_instructions() -> dict[str, str] | None:
 
 
 # ------------------------------------------------------------------- batches
-def static_camera_of(env: Any, name: str = "static") -> CalvinStaticCamera:
-    """The env camera called ``name`` as a :class:`CalvinStaticCamera`."""
-    cams = list(getattr(env, "cameras", None) or [])
-    names = [getattr(cam, "name", None) for cam in cams]
-    if name not in names:
-        raise ValueError(f"CALVIN env has no camera named {name!r} (its cameras: {names}); "
-                         "set CalvinEvalConfig.static_camera")
-    cam = cams[names.index(name)]
-    return CalvinStaticCamera.from_pybullet(cam.viewMatrix, cam.fov, cam.width, cam.height, source=f"env camera {name!r}")
-
-
 def calvin_observation(obs: Mapping[str, Any], camera: CalvinStaticCamera, instruction: str, task: str, *,
                        images: bool = True) -> Observation:
     """A CALVIN observation -> the benchmark-neutral :class:`Observation`: ``pose`` (8,) xyzw and,
@@ -318,20 +309,15 @@ class SubtaskOutcome:
 
 
 def _reset(env: Any, state: InitialState) -> Any:
-    """Reset to ``state`` with the gripper command of ``state``.
+    """Reset ``env`` to ``state`` with the gripper command of ``state`` (:meth:`.sim.CalvinSim.reset`)."""
+    from patchalign.envs.calvin.sim import CalvinSim
 
-    calvin_env's ``Robot.reset`` restores the joints but not the last gripper command
-    (``robot_obs[14]``): after a trial that ended closed, the next one would begin "closed"
-    with an open gripper, and each trial's input would depend on how the previous one ended.
-    """
-    obs = env.reset(robot_obs=np.asarray(state.robot_obs), scene_obs=np.asarray(state.scene_obs))
-    robot = getattr(env, "robot", None)
-    if robot is not None and hasattr(robot, "gripper_action"):
-        wanted = 1 if float(state.robot_obs[14]) > 0 else -1
-        if robot.gripper_action != wanted:
-            robot.gripper_action = wanted
-            obs = env.get_obs()
-    return obs
+    return CalvinSim(env, static_camera=_first_camera_name(env)).reset(state)
+
+
+def _first_camera_name(env: Any) -> str:
+    names = [getattr(cam, "name", None) for cam in getattr(env, "cameras", None) or []]
+    return "static" if "static" in names else (names[0] if names else "static")
 
 
 def run_chain(
@@ -345,27 +331,40 @@ def run_chain(
     """Reset to ``state``, then perform ``subtasks`` in order until one fails.
 
     Each subtask has ``config.max_steps`` steps and its own instruction; success is decided by
-    the oracle against the scene at the start of that subtask.
+    the oracle against the scene at the start of that subtask. Images are rendered only for
+    the observations the policy plans from. A predictor with ``bind_subtask(sim, oracle, task,
+    start_info)`` (the closed-loop ceiling, :mod:`.oracle`) is told when each subtask begins.
+
+    Args:
+        env: calvin_env's env, a :class:`~.sim.CalvinSim`, or a fake of either.
 
     Returns:
         one outcome per subtask attempted (the last one failed unless all succeeded).
     """
-    obs = _reset(env, state)
-    camera = static_camera_of(env, config.static_camera)
+    from patchalign.envs.calvin.sim import as_sim
+
+    sim = as_sim(env, config.static_camera)
+    obs = sim.reset(state)
+    camera = sim.camera
     image_size = None if config.image_size is None else tuple(config.image_size)
     policy = ClosedLoop(predictor, nhist=config.nhist, replan_every=config.execute_steps, image_size=image_size)
+    bind = getattr(predictor, "bind_subtask", None)
     outcomes: list[SubtaskOutcome] = []
     for task in subtasks:
-        start_info = env.get_info()
+        start_info = sim.get_info()
         policy.reset()
+        if callable(bind):
+            bind(sim, oracle, task, start_info)
         instruction = config.instructions[task]
 
         def step(pose: np.ndarray, images: bool) -> StepOutcome:
             nonlocal obs
-            obs, _, _, info = env.step(pose_to_calvin_action(pose, gripper_threshold=config.gripper_threshold))
+            obs, info = sim.step(pose_to_calvin_action(pose, gripper_threshold=config.gripper_threshold), render=images)
             solved = task in oracle.get_task_info_for_set(start_info, info, {task})
             return StepOutcome(calvin_observation(obs, camera, instruction, task, images=images), success=solved)
 
+        if "rgb_obs" not in obs:  # the previous subtask ended on a step without images
+            obs = sim.render()
         result = run_closed_loop(policy, step, calvin_observation(obs, camera, instruction, task),
                                  max_steps=config.max_steps)
         outcomes.append(SubtaskOutcome(task, result.success, result.steps))
@@ -646,26 +645,24 @@ def _state_of(initial_condition: Mapping[str, Any], setup: Sequence[str] = ()) -
     return InitialState(np.asarray(robot_obs, dtype=np.float64), np.asarray(scene_obs, dtype=np.float64), tuple(setup))
 
 
-def initial_states_from_calvin(
+def calvin_trial_conditions(
     tasks: Sequence[str],
     per_task: int,
     *,
     num_sequences: int = 1000,
     sequences: Sequence[tuple[Mapping[str, Any], Sequence[str]]] | None = None,
-    state_of: Callable[[Mapping[str, Any], Sequence[str]], InitialState] | None = None,
-) -> dict[str, list[InitialState]]:
-    """Trial starts for each task from CALVIN's evaluation sequences.
+) -> dict[str, list[tuple[dict[str, Any], tuple[str, ...]]]]:
+    """The CALVIN initial conditions the tasks protocol's trials start from, with their setups.
 
-    A task that begins some sequence starts from those sequences' initial states. A task that
-    begins none (its precondition is no initial condition: ``stack_block``) starts where it comes
-    earliest in a sequence, with the subtasks before it as :attr:`InitialState.setup`; among
-    those, setups made only of ``tasks`` come first (a policy trained on the six tasks can lift
-    the red block from the slider, not the blue one from the table), then distinct setups.
+    A task that begins some sequence starts from those sequences' initial conditions, in
+    CALVIN's order. A task that begins none (its precondition is no initial condition:
+    ``stack_block``) starts where it comes earliest in a sequence, with the subtasks before it
+    as the setup; among those, setups made only of ``tasks`` come first (a policy trained on
+    the six tasks can lift the red block from the slider, not the blue one from the table),
+    then distinct setups.
 
-    Args:
-        sequences: ``[(initial_condition, task ids)]`` instead of :func:`calvin_sequences`.
-        state_of: ``(initial_condition, setup) -> InitialState`` (default: CALVIN's
-            ``get_env_state_for_initial_condition``).
+    Returns:
+        ``{calvin_id: [(initial_condition, setup), ...]}``, at most ``per_task`` each.
 
     Raises:
         ValueError: a task that no sequence contains, saying what to do.
@@ -673,8 +670,7 @@ def initial_states_from_calvin(
     ids = resolve_tasks(tasks)
     if sequences is None:
         sequences = calvin_sequences(num_sequences)
-    state_of = state_of or _state_of
-    out: dict[str, list[InitialState]] = {}
+    out: dict[str, list[tuple[dict[str, Any], tuple[str, ...]]]] = {}
     for task in ids:
         candidates = [(list(seq).index(task), cond, tuple(seq)) for cond, seq in sequences if task in seq]
         if not candidates:
@@ -688,8 +684,28 @@ def initial_states_from_calvin(
             chosen.sort(key=lambda c: (not set(c[2][:first]) <= set(ids), c[2][:first]))
             logger.info("%s starts no CALVIN sequence: its trials first perform %s", task,
                         sorted({" -> ".join(c[2][:first]) for c in chosen[:per_task]}))
-        out[task] = [state_of(cond, seq[:first]) for _, cond, seq in chosen[:per_task]]
+        out[task] = [(dict(cond), seq[:first]) for _, cond, seq in chosen[:per_task]]
     return out
+
+
+def initial_states_from_calvin(
+    tasks: Sequence[str],
+    per_task: int,
+    *,
+    num_sequences: int = 1000,
+    sequences: Sequence[tuple[Mapping[str, Any], Sequence[str]]] | None = None,
+    state_of: Callable[[Mapping[str, Any], Sequence[str]], InitialState] | None = None,
+) -> dict[str, list[InitialState]]:
+    """Trial starts for each task from CALVIN's evaluation sequences (:func:`calvin_trial_conditions`).
+
+    Args:
+        sequences: ``[(initial_condition, task ids)]`` instead of :func:`calvin_sequences`.
+        state_of: ``(initial_condition, setup) -> InitialState`` (default: CALVIN's
+            ``get_env_state_for_initial_condition``).
+    """
+    state_of = state_of or _state_of
+    chosen = calvin_trial_conditions(tasks, per_task, num_sequences=num_sequences, sequences=sequences)
+    return {task: [state_of(cond, setup) for cond, setup in pairs] for task, pairs in chosen.items()}
 
 
 # ------------------------------------------------------------ the real thing
@@ -733,8 +749,17 @@ def write_split_config(out_dir: str | os.PathLike, *, scene: str = "calvin_scene
     return Path(out_dir)
 
 
-def make_calvin_env(config: CalvinEvalConfig) -> Any:
-    """The PyBullet environment of ``config.dataset_dir``, rendering headless with EGL."""
+def make_calvin_env(config: CalvinEvalConfig, *, cameras: Sequence[str] | None = None) -> Any:
+    """The PyBullet environment of ``config.dataset_dir``, rendering headless with EGL.
+
+    Args:
+        cameras: the cameras of the split's config to build (default: only
+            ``config.static_camera``, the one the policy sees). Each camera costs its render
+            on every rendered step (the gripper camera ~0.1 s on a CPU), so the others are left out.
+
+    Raises:
+        ValueError: a camera the split's config does not have.
+    """
     from patchalign.envs.gl_order import import_policy_stack
 
     path = validate_dataset_dir(config.dataset_dir)
@@ -747,6 +772,14 @@ def make_calvin_env(config: CalvinEvalConfig) -> Any:
     except ImportError as err:
         raise CalvinNotInstalledError(f"cannot import calvin_env / hydra ({err}).\n{CALVIN_INSTALL}") from err
     render_config = OmegaConf.load(path / ".hydra" / "merged_config.yaml")
+    wanted = list(cameras) if cameras is not None else [config.static_camera]
+    available = list(render_config.env.cameras.keys())
+    unknown = [c for c in wanted if c not in available]
+    if unknown:
+        raise ValueError(f"{path}: the split's config has no camera {unknown} (it has {available})")
+    for name in available:
+        if name not in wanted:
+            del render_config.env.cameras[name]
     return hydra.utils.instantiate(render_config.env, show_gui=False, use_vr=False, use_scene_info=True, use_egl=True)
 
 

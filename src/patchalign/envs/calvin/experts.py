@@ -62,6 +62,7 @@ __all__ = [
     "RotateExpert",
     "SliderExpert",
     "StackExpert",
+    "expert_family",
     "make_expert",
 ]
 
@@ -376,6 +377,9 @@ class StackExpert(Expert):
     """``stack_block``: with a block in the hand, set it on the nearest other block on the table
     and back off (the oracle: the block touches only blocks, and is at rest)."""
 
+    # The front edge of the shelf under the slider (y of the plank's front, m).
+    shelf_front_y = 0.016
+
     def __init__(self, task: str, start: SceneState, limits: MotionLimits | None = None) -> None:
         super().__init__(task, start, limits)
         held = sorted(start.held)
@@ -400,13 +404,20 @@ class StackExpert(Expert):
         if scene.gripper_command == CLOSE:
             if self.colour not in scene.held:
                 return self.fail(scene, f"the {self.colour} block left the hand before it was placed")
+            if held[1] > self.shelf_front_y:
+                # Lifted from the shelf under the slider: out to the front first, rising, as the
+                # slider's inclined panel beside the block rises toward the back.
+                out = np.array([scene.tcp_position[0], scene.tcp_position[1] - (held[1] - self.shelf_front_y + 0.03),
+                                max(scene.tcp_position[2], place[2] + 0.05)])
+                return self.toward(scene, out, scene.tcp_orientation, CLOSE)
             if self.at(scene, place, settled=True):
                 return self.hold(scene, OPEN)
             return self.approach_then(scene, place + np.array([0.0, 0.0, 0.05]), place, scene.tcp_orientation, CLOSE)
-        if "robot" in scene.contacts[self.colour] and scene.gripper_width < OPEN_WIDTH - 0.005:
-            return self.hold(scene, OPEN)  # opening
-        if self.base not in scene.contacts[self.colour] and "robot" not in scene.contacts[self.colour]:
+        touched = scene.contacts[self.colour]
+        if touched & {"table", "slider", "drawer", "other"}:
             return self.fail(scene, f"the {self.colour} block fell off the {self.base} block")
+        if "robot" in touched and scene.gripper_width < OPEN_WIDTH - 0.005:
+            return self.hold(scene, OPEN)  # opening
         up = scene.tcp_position.copy()
         up[2] = base[2] + 0.04 + 0.12
         return self.toward(scene, up, scene.tcp_orientation, OPEN)
@@ -518,18 +529,18 @@ class SliderExpert(Expert):
 
 
 # =================================================================== registry
-_PATTERNS: list[tuple[re.Pattern[str], Callable[..., Expert]]] = [
-    (re.compile(r"lift_(red|blue|pink)_block_(table|slider)"),
+_PATTERNS: list[tuple[re.Pattern[str], type[Expert], Callable[..., Expert]]] = [
+    (re.compile(r"lift_(red|blue|pink)_block_(table|slider)"), LiftExpert,
      lambda task, start, m, limits: LiftExpert(task, start, m.group(1), m.group(2), limits)),
-    (re.compile(r"rotate_(red|blue|pink)_block_(left|right)"),
+    (re.compile(r"rotate_(red|blue|pink)_block_(left|right)"), RotateExpert,
      lambda task, start, m, limits: RotateExpert(task, start, m.group(1), 1 if m.group(2) == "left" else -1, limits)),
-    (re.compile(r"push_(red|blue|pink)_block_(left|right)"),
+    (re.compile(r"push_(red|blue|pink)_block_(left|right)"), PushExpert,
      lambda task, start, m, limits: PushExpert(task, start, m.group(1), -1 if m.group(2) == "left" else 1, limits)),
-    (re.compile(r"(open|close)_drawer"),
+    (re.compile(r"(open|close)_drawer"), DrawerExpert,
      lambda task, start, m, limits: DrawerExpert(task, start, 1 if m.group(1) == "open" else -1, limits)),
-    (re.compile(r"move_slider_(left|right)"),
+    (re.compile(r"move_slider_(left|right)"), SliderExpert,
      lambda task, start, m, limits: SliderExpert(task, start, 1 if m.group(1) == "left" else -1, limits)),
-    (re.compile(r"stack_block"), lambda task, start, m, limits: StackExpert(task, start, limits)),
+    (re.compile(r"stack_block"), StackExpert, lambda task, start, m, limits: StackExpert(task, start, limits)),
 ]
 
 # The CALVIN task ids with an expert.
@@ -541,14 +552,24 @@ EXPERT_TASKS: tuple[str, ...] = (
 )  # fmt: skip
 
 
+def _match(task: str) -> tuple[re.Match[str], type[Expert], Callable[..., Expert]]:
+    for pattern, family, build in _PATTERNS:
+        match = pattern.fullmatch(task)
+        if match:
+            return match, family, build
+    raise ValueError(f"no scripted expert for CALVIN task {task!r}; experts exist for {list(EXPERT_TASKS)}")
+
+
+def expert_family(task: str) -> str:
+    """The name of the expert class that performs ``task`` (e.g. ``"LiftExpert"``)."""
+    return _match(task)[1].__name__
+
+
 def make_expert(task: str, start: SceneState, limits: MotionLimits | None = None) -> Expert:
     """The expert of CALVIN task ``task`` for a subtask starting in ``start``.
 
     Raises:
         ValueError: no expert for this task (listing the tasks that have one).
     """
-    for pattern, build in _PATTERNS:
-        match = pattern.fullmatch(task)
-        if match:
-            return build(task, start, match, limits)
-    raise ValueError(f"no scripted expert for CALVIN task {task!r}; experts exist for {list(EXPERT_TASKS)}")
+    match, _, build = _match(task)
+    return build(task, start, match, limits)

@@ -75,6 +75,7 @@ __all__ = [
     "CalvinFrame",
     "CalvinStaticCamera",
     "LanguageSegment",
+    "calvin_episode",
     "convert_calvin",
     "euler_xyz_to_quaternion",
     "gripper_action_to_openness",
@@ -111,6 +112,7 @@ CALVIN_TASKS: tuple[str, ...] = (
 )  # fmt: skip
 
 ROBOT_OBS_DIM = 15
+ENV_ACTION_LAYOUT = "absolute tcp xyz, euler xyz (pybullet), gripper -1 close / +1 open"
 SCENE_OBS_DIM = 24
 ACTION_DIM = 7
 
@@ -570,6 +572,70 @@ def _next_frame_exists(split_dir: Path, end: int, ranges: np.ndarray | None) -> 
     return frame_path(split_dir, end + 1).is_file()
 
 
+def calvin_episode(
+    rgb_static: np.ndarray,
+    depth_static: np.ndarray,
+    robot_obs: np.ndarray,
+    next_robot_obs: np.ndarray,
+    env_actions: np.ndarray,
+    camera: CalvinStaticCamera,
+    *,
+    instruction: str,
+    task: str,
+    seed: int,
+    meta: Mapping[str, Any],
+    episode_cls: type | None = None,
+) -> "Episode":
+    """One dense episode in the layout every CALVIN store has, converted or scripted.
+
+    Args:
+        rgb_static: ``(T, H, W, 3)`` uint8 static camera images.
+        depth_static: ``(T, H, W)`` metric depth of the static camera (m).
+        robot_obs: ``(T, 15)`` calvin_env's ``robot_obs`` of each frame.
+        next_robot_obs: ``(15,)`` the frame after the last (its pose is the last target).
+        env_actions: ``(T, 7)`` the absolute actions taken at each frame (xyz, Euler, gripper).
+        camera: the static camera the images come from.
+        instruction, task, seed: the episode's.
+        meta: free metadata (``initial_robot_obs`` / ``initial_scene_obs`` among it).
+
+    Returns:
+        the :class:`~patchalign.data.Episode`: ``rgb`` (T, 1, 3, H, W), ``pcd`` and ``depth``
+        of the camera named ``static``, ``proprio[t]`` the tool pose at frame t, ``action[t]``
+        the pose at frame t + 1, keyframes at the gripper changes and the last frame.
+    """
+    from patchalign.data.episode import pcd_from_depth
+
+    if episode_cls is None:
+        from patchalign.data import Episode as episode_cls
+    rgb_static, depth_static = np.asarray(rgb_static), np.asarray(depth_static)
+    t = rgb_static.shape[0]
+    if depth_static.shape != (t, camera.height, camera.width) or rgb_static.shape != (t, camera.height, camera.width, 3):
+        raise ValueError(f"static images: expected rgb ({t}, {camera.height}, {camera.width}, 3) and depth "
+                         f"({t}, {camera.height}, {camera.width}) for this camera, got {rgb_static.shape} and "
+                         f"{depth_static.shape}")
+    proprio = robot_obs_to_pose(np.asarray(robot_obs))
+    action = np.concatenate([proprio[1:], robot_obs_to_pose(np.asarray(next_robot_obs))[None]], axis=0)
+    depth = depth_static.astype(np.float32)[:, None]
+    intrinsics = camera.intrinsics()[None]
+    extrinsics = np.broadcast_to(camera.extrinsics(), (t, 1, 4, 4)).copy()
+    return episode_cls(
+        rgb=np.ascontiguousarray(rgb_static.transpose(0, 3, 1, 2)[:, None]),
+        pcd=pcd_from_depth(depth, intrinsics, extrinsics),
+        proprio=proprio,
+        action=action,
+        instruction=instruction,
+        task=task,
+        cameras=["static"],
+        seed=int(seed),
+        keyframes=discover_keyframes(proprio[:, 7]),
+        intrinsics=intrinsics,
+        extrinsics=extrinsics,
+        depth=depth,
+        env_action=np.asarray(env_actions, dtype=np.float32),
+        meta=dict(meta),
+    )
+
+
 def _segment_episode(
     split_dir: Path,
     segment: LanguageSegment,
@@ -579,8 +645,6 @@ def _segment_episode(
     split: str,
     episode_cls: type,
 ) -> "Episode":
-    from patchalign.data.episode import pcd_from_depth
-
     frames = [read_calvin_frame(frame_path(split_dir, i)) for i in range(segment.start, segment.end + 1)]
     sizes = {f.depth_static.shape for f in frames}
     if sizes != {(camera.height, camera.width)}:
@@ -588,30 +652,14 @@ def _segment_episode(
             f"{split_dir}: segment {segment.index} has static images of size {sorted(sizes)}, the camera config says "
             f"{(camera.height, camera.width)}"
         )
-    proprio = robot_obs_to_pose(np.stack([f.robot_obs for f in frames]))
     if _next_frame_exists(split_dir, segment.end, ranges):
-        last_target = robot_obs_to_pose(read_calvin_frame(frame_path(split_dir, segment.end + 1)).robot_obs)
+        next_obs = read_calvin_frame(frame_path(split_dir, segment.end + 1)).robot_obs
     else:
-        last_target = proprio[-1]  # the recording ends here: hold the pose
-    action = np.concatenate([proprio[1:], last_target[None]], axis=0)
-    t = len(frames)
-    depth = np.stack([f.depth_static for f in frames]).astype(np.float32)[:, None]
-    intrinsics = camera.intrinsics()[None]
-    extrinsics = np.broadcast_to(camera.extrinsics(), (t, 1, 4, 4)).copy()
-    return episode_cls(
-        rgb=np.ascontiguousarray(np.stack([f.rgb_static for f in frames]).transpose(0, 3, 1, 2)[:, None]),
-        pcd=pcd_from_depth(depth, intrinsics, extrinsics),
-        proprio=proprio,
-        action=action,
-        instruction=segment.instruction,
-        task=segment.task,
-        cameras=["static"],
-        seed=segment.index,
-        keyframes=discover_keyframes(proprio[:, 7]),
-        intrinsics=intrinsics,
-        extrinsics=extrinsics,
-        depth=depth,
-        env_action=np.stack([f.actions for f in frames]).astype(np.float32),
+        next_obs = frames[-1].robot_obs  # the recording ends here: hold the pose
+    return calvin_episode(
+        np.stack([f.rgb_static for f in frames]), np.stack([f.depth_static for f in frames]),
+        np.stack([f.robot_obs for f in frames]), next_obs, np.stack([f.actions for f in frames]), camera,
+        instruction=segment.instruction, task=segment.task, seed=segment.index, episode_cls=episode_cls,
         meta={
             "source": "calvin",
             "split": split,
@@ -620,11 +668,11 @@ def _segment_episode(
             "frame_end": segment.end,
             "paper_label": label,
             "camera_source": camera.source,
-            "env_action_layout": "absolute tcp xyz, euler xyz (pybullet), gripper -1 close / +1 open",
+            "env_action_layout": ENV_ACTION_LAYOUT,
             "initial_robot_obs": frames[0].robot_obs.tolist(),
             "initial_scene_obs": frames[0].scene_obs.tolist(),
         },
-    )
+    )  # fmt: skip
 
 
 def convert_calvin(
