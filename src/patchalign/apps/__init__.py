@@ -3,7 +3,7 @@
 =================  =======================================================================
 module             command
 =================  =======================================================================
-:mod:`.collect`    ``patchalign collect metaworld``: scripted-expert demonstrations
+:mod:`.collect`    ``patchalign collect metaworld | calvin``: scripted-expert demos
 :mod:`.convert`    ``patchalign convert rlbench-packaged | rlbench-raw | calvin``
 :mod:`.train`      ``patchalign train``, ``patchalign cache-features``
 :mod:`.evaluate`   ``patchalign eval``: Meta-World, RLBench, CALVIN, the closed-loop ceiling

@@ -256,7 +256,9 @@ class _GraspingExpert(Expert):
             return self.hold(scene, CLOSE)  # closing; the caller moves on once the block is held
         if scene.gripper_width < OPEN_WIDTH - 0.005:  # still opening
             return self.toward(scene, top, orientation, OPEN)
-        if self.at(scene, target, orientation, settled=True):
+        # Close once at rest within 1.2 cm: over the shelf the arm's IK settles up to 7 mm
+        # above a tilted target and creeps the rest at ~0.1 mm a step.
+        if self.at(scene, target, orientation, tolerance=0.012, settled=True):
             return self.hold(scene, CLOSE)
         return self.approach_then(scene, top, target, orientation, OPEN)
 

@@ -144,6 +144,9 @@ class CalvinSim:
         close = getattr(self.env, "close", None)
         if callable(close):
             close()
+            if getattr(self.env, "ownsPhysicsClient", False):
+                # calvin_env's __del__ closes again and raises on the gone connection.
+                self.env.ownsPhysicsClient = False
 
 
 def _python_state(env: Any) -> dict[str, Any]:
