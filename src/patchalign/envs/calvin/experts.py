@@ -470,27 +470,29 @@ class DrawerExpert(Expert):
                 return self.hold(scene, OPEN)
             back = contact - 0.08 * self.approach + np.array([0.0, 0.0, 0.06])
             return self.toward(scene, back, self.orientation, scene.gripper_command)
+        # On the handle's line of motion: near it sideways (pushing: at the bar's height within
+        # 6 mm, so that the fingertips do not ride over its top), and from 1.5 cm short of the
+        # contact point to 4 cm past it along the motion (the fingertips cross the gap to the
+        # bar before it moves with them).
+        motion = axis * self.direction
+        offset = scene.tcp_position - contact
+        along = float(np.dot(offset, motion))
+        lateral = offset - float(np.dot(offset, axis)) * axis
+        sideways = 0.012 if self.direction > 0 else self.limits.reach
+        engaged = np.linalg.norm(lateral) < sideways and -0.015 < along < 0.04
         if self.direction > 0:
-            engaged = self.at(scene, contact, tolerance=0.012)
             if engaged and scene.gripper_command == OPEN:
-                return self.hold(scene, CLOSE) if self.at(scene, contact, settled=True) else \
-                    self.toward(scene, contact, self.orientation, OPEN, fine=True)
-            if engaged and scene.gripper_command == CLOSE:
-                goal = contact + axis * (self.distance + 0.01 - moved)
-                return self.toward(scene, goal, self.orientation, CLOSE, fine=True)
+                if self.at(scene, contact, tolerance=0.012, settled=True):
+                    return self.hold(scene, CLOSE)
+                return self.toward(scene, contact, self.orientation, OPEN, fine=True)
             gripper = OPEN
         else:
-            offset = scene.tcp_position - contact
-            along = float(np.dot(offset, axis))  # > 0: in front of the push point
-            lateral = offset - along * axis
-            # Pushing: on the bar's line (the tool reached the bottom of its approach) and at
-            # most 4 cm past the push point (the bar gives way as the fingers press it).
-            if np.linalg.norm(lateral) < self.limits.reach and -0.04 < along < 0.03:
-                goal = contact - axis * (self.distance + 0.01 - moved)
-                return self.toward(scene, goal, self.orientation, CLOSE, fine=True)
             gripper = CLOSE
+        if engaged and scene.gripper_command == CLOSE:
+            goal = contact + motion * (self.distance + 0.01 - moved)
+            return self.toward(scene, goal, self.orientation, CLOSE, fine=True)
         top = contact - 0.09 * self.approach + (0.03 * axis if self.direction < 0 else 0.0)
-        bottom = contact + (0.025 * axis if self.direction < 0 else 0.0)
+        bottom = contact + (0.01 * axis if self.direction < 0 else 0.0)
         return self.approach_then(scene, top, bottom, self.orientation, gripper)
 
 
