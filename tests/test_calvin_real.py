@@ -4,6 +4,10 @@ Skipped unless calvin_env and calvin_models (calvin_agent) are importable; docs/
 how to install them on a CPU machine. They are not part of CI: run
 ``python -m pytest tests/test_calvin_real.py`` from that environment. CALVIN's sequence
 search runs once (minutes) and is cached (``$PATCHALIGN_CACHE``).
+
+The tests that run whole episodes are marked slow; their subprocess limits are generous
+(an hour): on a 2-core machine shared with training runs a subprocess may get a fraction of a
+core, and a limit is no speed check (speed is BENCHMARKS.md's).
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ pytestmark = pytest.mark.skipif(
     reason="needs calvin_env and calvin_models (docs/calvin.md)",
 )
 
-from patchalign.envs.calvin.format import PAPER_TASKS  # noqa: E402
+from patchalign.envs.calvin.format import PAPER_TASK_IDS, PAPER_TASKS  # noqa: E402
 from patchalign.envs.calvin.evaluate import (  # noqa: E402
     CalvinEvalConfig,
     InitialState,
@@ -33,6 +37,10 @@ from patchalign.envs.calvin.evaluate import (  # noqa: E402
     static_camera_of,
     write_split_config,
 )
+
+
+# A wall-clock limit on the subprocesses only against a hang, not a speed check (module docstring).
+SUBPROCESS_LIMIT = 3600
 
 
 @pytest.fixture(scope="module")
@@ -113,6 +121,7 @@ def test_the_oracle_sees_nothing_when_the_robot_holds_still(env, paper_states):
     assert oracle.get_task_info_for_set(start, info, {"open_drawer"}) == set()
 
 
+@pytest.mark.slow
 def test_cli_end_to_end_with_a_lazily_loaded_checkpoint(split, tmp_path):
     """`patchalign eval --benchmark calvin` in a fresh process: the checkpoint loads on the first
     prediction, after PyBullet's EGL plugin (this order segfaulted before patchalign.envs.gl_order)."""
@@ -130,7 +139,7 @@ def test_cli_end_to_end_with_a_lazily_loaded_checkpoint(split, tmp_path):
         [sys.executable, "-m", "patchalign", "eval", "--benchmark", "calvin", "--checkpoint", str(ckpt),
          "--dataset-dir", str(split), "--tasks", "open drawer,stack block", "--episodes", "1", "--max-steps", "20",
          "--instructions", str(instructions), "--out", str(out)],
-        capture_output=True, text=True, timeout=900, env={**os.environ, "OMP_NUM_THREADS": "1"},
+        capture_output=True, text=True, timeout=SUBPROCESS_LIMIT, env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
     assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
     results = json.loads((out / "results.json").read_text())
@@ -141,6 +150,7 @@ def test_cli_end_to_end_with_a_lazily_loaded_checkpoint(split, tmp_path):
     assert tasks["stack_block"]["setup_failures"] == [1] and tasks["stack_block"]["setup"][0].startswith("lift_")
 
 
+@pytest.mark.slow
 def test_cli_chains_with_calvins_own_instructions(split, tmp_path):
     """CALVIN's chains protocol end to end; the instructions are calvin_models' validation annotations."""
     sys.path.insert(0, os.path.dirname(__file__))
@@ -156,10 +166,111 @@ def test_cli_chains_with_calvins_own_instructions(split, tmp_path):
         [sys.executable, "-m", "patchalign", "eval", "--benchmark", "calvin", "--checkpoint", str(ckpt),
          "--dataset-dir", str(split), "--calvin-protocol", "chains", "--episodes", "2", "--max-steps", "10",
          "--out", str(out)],
-        capture_output=True, text=True, timeout=900, env={**os.environ, "OMP_NUM_THREADS": "1"},
+        capture_output=True, text=True, timeout=SUBPROCESS_LIMIT, env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
     assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
     results = json.loads((out / "results.json").read_text())
     assert list(results["tasks"]) == [f"{k} in a row" for k in range(1, 6)]
     assert results["meta"]["average_length"] == [0.0]  # a random policy completes nothing in 10 steps
     assert sum(v["attempts"] for v in results["meta"]["per_subtask"][0].values()) == 2
+
+
+# ------------------------------------------------------------ scripted experts
+def test_the_handle_points_lie_on_the_handles(env, paper_states):
+    """Rays cast at the handle points from scene.read_scene hit the handle links there."""
+    import pybullet as p
+
+    from patchalign.envs.calvin.scene import read_scene
+
+    for state in (paper_states["open_drawer"][0], paper_states["move_slider_right"][0]):
+        _reset(env, state)
+        scene = read_scene(env)
+        table = next(o for o in env.scene.fixed_objects if o.name == "table")
+        drawer = np.asarray(scene.handles["drawer"])
+        hit = p.rayTest(drawer + [0, 0, 0.1], drawer - [0, 0, 0.1], physicsClientId=env.cid)[0]
+        assert hit[0] == table.uid and hit[1] == table.info_dict["links"]["drawer_link"]
+        assert abs(hit[3][2] - 0.381) < 0.004  # the bar's top, 2 cm above its centre
+        slider = np.asarray(scene.handles["slider"])
+        hit = p.rayTest(slider + [0.1, 0, 0], slider - [0.1, 0, 0], physicsClientId=env.cid)[0]
+        assert hit[0] == table.uid and hit[1] == table.info_dict["links"]["slide_link"]
+        assert abs(hit[3][0] - (slider[0] + 0.022)) < 0.005  # the bar's right face, 2.2 cm off its centre
+        np.testing.assert_allclose(scene.door_axes["drawer"], [0, -1, 0], atol=1e-6)
+        np.testing.assert_allclose(scene.door_axes["slider"], [-1, 0, 0], atol=1e-6)
+
+
+def test_a_branch_restores_the_simulation(env, paper_states):
+    from patchalign.envs.calvin.experts import make_expert
+    from patchalign.envs.calvin.sim import CalvinSim
+
+    sim = CalvinSim(env)
+    sim.reset(paper_states["lift_red_block_slider"][0])
+    expert = make_expert("lift_red_block_slider", sim.scene())
+    for _ in range(5):
+        sim.step(expert.act(sim.scene()).calvin_action(), render=False)
+    before = env.get_state_obs()
+    with sim.branch():
+        for _ in range(40):
+            sim.step(expert.act(sim.scene()).calvin_action(), render=False)
+        assert env.robot.gripper_action == -1  # the branch got to the grasp
+    after = env.get_state_obs()
+    # Joints, gripper and scene exactly; the tcp pose PyBullet reports after a step is the one
+    # of the step's last sub-step start (1/240 s old), after restoreState the current one.
+    np.testing.assert_allclose(after["robot_obs"][6:], before["robot_obs"][6:], atol=1e-9)
+    np.testing.assert_allclose(after["scene_obs"], before["scene_obs"], atol=1e-9)
+    np.testing.assert_allclose(after["robot_obs"][:3], before["robot_obs"][:3], atol=2e-3)
+    # Stepping on from the restored state goes as stepping on from the original would have.
+    action = expert.act(sim.scene()).calvin_action()
+    with sim.branch():
+        a, _ = sim.step(action, render=False)
+    b, _ = sim.step(action, render=False)
+    np.testing.assert_allclose(a["robot_obs"], b["robot_obs"], atol=1e-6)
+
+
+def test_collection_starts_avoid_every_evaluation_trial():
+    from patchalign.envs.calvin.evaluate import calvin_trial_conditions
+    from patchalign.envs.calvin.starts import collection_starts, condition_key
+
+    trials = calvin_trial_conditions(list(PAPER_TASKS), 25)
+    evaluation = {condition_key(c) for pairs in trials.values() for c, _ in pairs}
+    for task in PAPER_TASK_IDS.values():
+        starts = list(collection_starts(task, max_variants=2))
+        assert len(starts) >= 2 * 7, (task, len(starts))
+        assert not {condition_key(s.condition) for s in starts} & evaluation, task
+        assert len({s.key for s in starts}) == len(starts)
+
+
+@pytest.mark.slow
+def test_cli_collects_one_demo_per_paper_task(split, tmp_path):
+    report = tmp_path / "report.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "patchalign", "collect", "calvin", "--tasks", "paper", "--demos", "1",
+         "--dataset-dir", str(split), "--out", str(tmp_path / "store"), "--report", str(report), "--no-progress"],
+        capture_output=True, text=True, timeout=SUBPROCESS_LIMIT, env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
+    tasks = {r["task"]: r for r in json.loads(report.read_text())["tasks"]}
+    assert set(tasks) == set(PAPER_TASK_IDS.values()) and all(r["demos"] == 1 for r in tasks.values())
+    from patchalign.data import EpisodeStore
+
+    store = EpisodeStore.open(tmp_path / "store")
+    assert sorted(store.tasks) == sorted(PAPER_TASK_IDS.values())
+    for i in range(len(store)):
+        ep = store[i]
+        assert ep.cameras == ["static"] and ep.rgb.shape[1:] == (1, 3, 200, 200) and ep.num_frames >= 10
+        assert np.isfinite(ep.pcd).any() and ep.instruction
+
+
+@pytest.mark.slow
+def test_cli_ceiling_on_one_trial_per_paper_task(split, tmp_path):
+    out = tmp_path / "ceiling"
+    proc = subprocess.run(
+        [sys.executable, "-m", "patchalign", "eval", "--benchmark", "calvin", "--oracle", "--preset", "calvin_cpu",
+         "--dataset-dir", str(split), "--episodes", "1", "--out", str(out)],
+        capture_output=True, text=True, timeout=SUBPROCESS_LIMIT, env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
+    results = json.loads((out / "results.json").read_text())
+    assert results["checkpoint"] == "oracle" and results["meta"]["predictor"] == "oracle"
+    assert set(results["tasks"]) == set(PAPER_TASK_IDS.values())
+    # The first trial of each task is one the ceiling solves (the 25-trial figures: docs/calvin.md).
+    assert {t: v["successes"] for t, v in results["tasks"].items()} == {t: [1.0] for t in PAPER_TASK_IDS.values()}
