@@ -7,6 +7,7 @@
     patchalign eval --checkpoint CKPT --benchmark calvin --dataset-dir SPLIT     # 6 tasks x 25
     patchalign eval --checkpoint CKPT --benchmark calvin --dataset-dir SPLIT \
                     --calvin-protocol chains --episodes 1000                   # CALVIN's chains
+    patchalign eval --oracle --preset calvin_cpu --benchmark calvin --dataset-dir SPLIT   # its ceiling
 
 Writes ``results.json``, ``results.md`` and ``results.png`` into ``--out`` (the same report
 for every benchmark). The checkpoint may be a run folder (its ``checkpoints/last``, or

@@ -21,7 +21,9 @@ Every prediction is a trajectory of L absolute poses, executed one environment s
 (``env.step(((x, y, z), (ex, ey, ez), (g,)))``, pybullet Euler angles, gripper -1 close / +1
 open). After every step CALVIN's task oracle compares the scene's info with the one at the
 start of the subtask; the subtask succeeds as soon as the oracle reports it. Between subtasks of
-a trial the scene is not reset; the predictor is reset and its gripper history restarts.
+a trial the scene is not reset; the predictor is reset and its gripper history restarts. Only
+the static camera is built (:func:`make_calvin_env`), and it renders only the observations the
+policy plans from (:class:`~.sim.CalvinSim`): with L = 12 that is one step in 12.
 
 The simulator is injected (formats.md, "CALVIN's simulator"): an ``env_factory(config)``
 returning an object with ``reset(robot_obs=, scene_obs=) -> obs``, ``step(action) -> (obs,
