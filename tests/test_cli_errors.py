@@ -52,6 +52,8 @@ def _calvin_split(root: Path) -> Path:
 CASES = [
     ("collect metaworld", ["collect", "metaworld", "--tasks", "reach-v3", "--demos", "0", "--out", "{tmp}/mw"],
      "CollectConfig.demos must be a positive int"),
+    ("collect calvin", ["collect", "calvin", "--tasks", "no_such_task", "--demos", "1", "--out", "{tmp}/cc",
+                        "--split-config", "{tmp}/nope"], "unknown CALVIN task 'no_such_task'"),
     ("convert calvin", ["convert", "calvin", "{tmp}/no_calvin", "--out", "{tmp}/c"], "no CALVIN split"),
     ("convert rlbench-raw", ["convert", "rlbench-raw", "{tmp}/no_rlbench", "--out", "{tmp}/c"],
      "no episode folders"),
