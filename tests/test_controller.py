@@ -241,8 +241,12 @@ def test_doing_nothing_fails_and_counts_steps(mw):
         "pick-place-v3", HoldPredictor(horizon=4), seed=3, nhist=2, horizon=4, replan_every=3, max_steps=20,
         env_config=EnvConfig(image_size=32),
     )
+    diagnostics = result.pop("diagnostics")
     assert result == {"task": "pick-place-v3", "seed": 3, "success": False, "steps": 20,
                       "success_step": None, "predictions": 7}
+    # Held still at the start pose, far above the puck: it never got near it.
+    assert diagnostics["phase"] == "approach" and diagnostics["near_step"] is None
+    assert diagnostics["final_hand_to_object"] > 0.1 and diagnostics["rule"] == "generic"
 
 
 @pytest.mark.metaworld

@@ -4,12 +4,14 @@
                     --episodes 20 --seeds 0,1,2 --out DIR [--workers 2] [--videos 2]
     patchalign eval --oracle --preset metaworld_cpu --benchmark metaworld --tasks medium \\
                     --episodes 20 --seeds 0 --out DIR         # the closed-loop ceiling
+    patchalign eval --checkpoint CKPT --tasks medium --videos 3 --videos-of failures --out DIR
     patchalign eval --checkpoint CKPT --benchmark calvin --dataset-dir SPLIT     # 6 tasks x 25
     patchalign eval --checkpoint CKPT --benchmark calvin --dataset-dir SPLIT \
                     --calvin-protocol chains --episodes 1000                   # CALVIN's chains
 
 Writes ``results.json``, ``results.md`` and ``results.png`` into ``--out`` (the same report
-for every benchmark). The checkpoint may be a run folder (its ``checkpoints/last``, or
+for every benchmark). On Meta-World every episode also records what it did (the phase it ended
+in, distances; ``patchalign failures`` tabulates them). The checkpoint may be a run folder (its ``checkpoints/last``, or
 ``checkpoints/best`` with ``--best``) or a checkpoint folder.
 """
 
@@ -125,7 +127,7 @@ def run_eval(args: argparse.Namespace) -> int:
             workers=args.workers, videos=args.videos, video_dir=out / "videos" if args.videos else None,
             video_format=args.video_format, device=args.device, precision=args.precision,
             sampler=args.sampler, num_inference_steps=args.num_inference_steps, max_steps=args.max_steps,
-            compile_policy=args.compile,
+            compile_policy=args.compile, videos_of=args.videos_of,
         )
     elif args.benchmark == "rlbench":
         from patchalign.envs.rlbench.evaluate import RLBenchEvalConfig, evaluate_rlbench
@@ -171,6 +173,10 @@ def register(subparsers) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel rollout processes per task (Meta-World)")
     p.add_argument("--replan-every", type=int, help="env steps between predictions (default: horizon/2)")
     p.add_argument("--videos", type=int, default=0, help="record this many episodes per task")
+    p.add_argument("--videos-of", choices=("first", "failures"), default="first",
+                   help="Meta-World: film the first --videos episodes (every step rendered), or the first --videos "
+                        "that fail (the frames the policy planned from, kept only for failed episodes: no extra "
+                        "rendering; the file name says the phase each ended in)")
     p.add_argument("--video-format", choices=("gif", "mp4"), default="gif")
     p.add_argument("--max-steps", type=int, help="Meta-World: episode step limit (default 500); CALVIN: steps per subtask (default 360)")
     p.add_argument("--device", default="cpu")

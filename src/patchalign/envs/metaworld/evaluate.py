@@ -57,8 +57,12 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
                        video_format: str, device: str, precision: str, sampler: str | None,
                        num_inference_steps: int | None, progress: bool = True,
                        max_steps: int | None = None, compile_policy: bool = False,
-                       oracle_config: dict[str, Any] | None = None) -> dict[str, Any]:
+                       oracle_config: dict[str, Any] | None = None, videos_of: str = "first") -> dict[str, Any]:
     """Success of a checkpoint on Meta-World tasks; results in the report format.
+
+    Each task's ``runs`` (one per seed, :func:`~.rollout.evaluate_task`) carry one
+    ``diagnostics`` record per episode (:mod:`.phases`); ``videos_of`` says which episodes of
+    the first seed are filmed (``"first"`` or ``"failures"``, up to ``videos`` per task).
 
     With ``checkpoint=None`` and ``oracle_config`` (a train config dict, e.g. a preset's), the
     closed-loop ceiling is evaluated instead: :class:`~patchalign.envs.metaworld.oracle.ExpertOracle`
@@ -78,6 +82,8 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
     horizon, replan, target = settings.horizon, settings.replan_every, settings.target
     meta: dict[str, Any] = {"horizon": horizon, "replan_every": replan, "cameras": list(settings.env_config.cameras),
                             "trajectory_target": target, "gripper": settings.controller.gripper}
+    if videos:
+        meta["videos_of"] = videos_of
     if oracle_config is None:
         from patchalign.precision import resolve_precision
 
@@ -104,6 +110,7 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
                 factory, task, episodes=episodes, seed=seed,
                 nhist=settings.nhist, horizon=horizon, replan_every=replan, workers=workers,
                 videos=videos if seed == seeds[0] else 0, video_dir=video_dir, video_format=video_format,
+                videos_of=videos_of,
                 env_config=settings.env_config, device=device, progress=progress, controller=settings.controller,
                 **({"max_steps": max_steps} if max_steps else {}),
             )

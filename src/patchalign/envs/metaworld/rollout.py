@@ -19,6 +19,12 @@ An episode counts as a success at the first step where Meta-World reports
 ``info["success"]``; it then ends. Evaluation seeds come from
 :func:`~.seeds.episode_seed` with purpose ``"eval"``, never overlapping the
 demonstration seeds.
+
+Every episode also records what it did, from the simulator's state (``"diagnostics"``, see
+:mod:`.phases`: the step each phase was first reached, the phase it ended in, final and
+closest distances). Videos are of the first episodes (every step rendered) or of the failed
+ones (``videos_of="failures"``: the frames the policy planned from, which are rendered anyway,
+kept for the episodes that fail).
 """
 
 from __future__ import annotations
@@ -36,12 +42,21 @@ import numpy as np
 from patchalign.envs.metaworld.controller import PositionController
 from patchalign.envs.metaworld.defaults import DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
 from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
+from patchalign.envs.metaworld.phases import StepState, tracker_for
 from patchalign.envs.metaworld.seeds import episode_seed
 from patchalign.envs.metaworld.tasks import region_floor, validate_task
 from patchalign.envs.runner import StepOutcome, run_closed_loop
 from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
 logger = logging.getLogger(__name__)
+
+# Which frames a video keeps: every env step (rendered for the video), or the steps the policy
+# plans from (rendered anyway).
+VIDEO_FRAMES = ("every_step", "planning_steps")
+# Which episodes of an evaluation are filmed: the first ``videos``, or the first ``videos`` failed.
+VIDEOS_OF = ("first", "failures")
+# Meta-World runs at 80 Hz; a video of every step at 20 fps plays 4x slower, easier to follow.
+VIDEO_FPS = 20
 
 
 @dataclass(frozen=True)
@@ -114,6 +129,7 @@ def run_episode(
     env: MetaWorldEnv | None = None,
     env_config: EnvConfig | None = None,
     device: str = "cpu",
+    video_frames: str = "every_step",
 ) -> dict[str, Any]:
     """Run one closed-loop episode.
 
@@ -126,19 +142,22 @@ def run_episode(
         seed: the env seed of this episode (e.g. ``episode_seed("eval", s, i)``).
         nhist, horizon, replan_every, max_steps, steps_per_waypoint, device:
             see :class:`RolloutConfig`.
-        record_video: keep the first camera's frame of every step.
+        record_video: keep frames of the first camera.
         controller: tracks the planned positions; default gains if ``None``.
         env: an env of ``task`` to reuse (its cameras are the policy's input);
             one is built from ``env_config`` (and closed) when ``None``.
         env_config: cameras, image size, render quality of a new env.
+        video_frames: ``"every_step"`` (the reset's frame and every step's, each rendered) or
+            ``"planning_steps"`` (the frames the predictor is given: no extra rendering).
 
     Returns:
         ``{"task", "seed", "success" (bool), "steps" (env steps taken),
         "success_step" (step index of the success or None), "predictions"
-        (predictor calls)}``, plus ``"frames"`` ``(T, H, W, 3)`` uint8 when
-        ``record_video``.
+        (predictor calls), "diagnostics" (what the episode did, :mod:`.phases`)}``, plus
+        ``"frames"`` ``(T, H, W, 3)`` uint8 when ``record_video``.
     """
     validate_task(task)
+    _check_choice("video_frames", video_frames, VIDEO_FRAMES)
     config = RolloutConfig(
         nhist=nhist,
         horizon=horizon,
@@ -154,7 +173,8 @@ def run_episode(
     elif env.task != task:
         raise ValueError(f"the env given is for task {env.task!r}, not {task!r}")
     try:
-        return _run(env, predictor, seed=seed, config=config, controller=controller, record_video=record_video)
+        return _run(env, predictor, seed=seed, config=config, controller=controller, record_video=record_video,
+                    video_frames=video_frames)
     finally:
         if own_env:
             env.close()
@@ -168,6 +188,7 @@ def _run(
     config: RolloutConfig,
     controller: PositionController,
     record_video: bool,
+    video_frames: str = "every_step",
 ) -> dict[str, Any]:
     policy = ClosedLoop(predictor, nhist=config.nhist, horizon=config.horizon, replan_every=config.replan_every,
                         steps_per_waypoint=config.steps_per_waypoint, device=config.device)
@@ -179,6 +200,10 @@ def _run(
         # A privileged predictor (the closed-loop ceiling, .oracle) follows the episode itself.
         bind(env, executed)
     frames = [obs["rgb"][0].transpose(1, 2, 0)] if record_video else []
+    every_frame = record_video and video_frames == "every_step"
+    filmed = [record_video]  # whether the last state is in the video
+    tracker = tracker_for(env.task)
+    tracker.start(StepState.from_env(env, obs["proprio"]))
 
     floor = region_floor(env.task)
 
@@ -189,13 +214,18 @@ def _run(
     def step(pose: np.ndarray, images: bool) -> StepOutcome:
         action = controller(env.tcp_setpoint, pose[:3], pose[7])
         # Render only what the predictor (next plan) or the video will see.
-        raw, _, success, truncated = env.step(action, render=record_video or images)
+        raw, _, success, truncated = env.step(action, render=every_frame or images)
         executed.append(action)
-        if record_video:
+        tracker.update(env.steps - 1, StepState.from_env(env, raw["proprio"]))
+        filmed[0] = every_frame or (record_video and images)
+        if filmed[0]:
             frames.append(raw["rgb"][0].transpose(1, 2, 0))
         return StepOutcome(observation(raw), success=bool(success), done=bool(truncated), reason="truncated")
 
     outcome = run_closed_loop(policy, step, observation(obs), max_steps=min(config.max_steps, env.max_steps))
+    if record_video and not filmed[0]:
+        # The last state, which no plan looked at: one frame, so the video shows how it ended.
+        frames.append(env.observe()["rgb"][0].transpose(1, 2, 0))
     result: dict[str, Any] = {
         "task": env.task,
         "seed": int(seed),
@@ -203,6 +233,7 @@ def _run(
         "steps": outcome.steps,
         "success_step": outcome.steps - 1 if outcome.success else None,
         "predictions": policy.predictions,
+        "diagnostics": tracker.summary(success=outcome.success),
     }
     if record_video:
         result["frames"] = np.stack(frames)
@@ -222,6 +253,7 @@ class TaskEvaluation:
     steps: list[int]
     success_steps: list[int | None]
     videos: list[str] = field(default_factory=list)
+    diagnostics: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -242,6 +274,7 @@ def evaluate_task(
     videos: int = 0,
     video_dir: str | os.PathLike | None = None,
     video_format: str = "gif",
+    videos_of: str = "first",
     env_config: EnvConfig | None = None,
     controller: PositionController | None = None,
     device: str = "cpu",
@@ -263,8 +296,12 @@ def evaluate_task(
         workers: processes running episodes in parallel (1 = in this process).
             Workers are started with "forkserver" (or "spawn"), never "fork",
             so no OpenGL or torch state is inherited.
-        videos: record the first ``videos`` episodes into ``video_dir``.
+        videos: record ``videos`` episodes into ``video_dir``.
         video_format: ``"gif"`` or ``"mp4"``.
+        videos_of: ``"first"``: the first ``videos`` episodes, every step rendered;
+            ``"failures"``: the first ``videos`` episodes that fail, from the frames the policy
+            planned from (every ``replan_every`` steps; rendered anyway, so filming costs no
+            rendering), kept only for the episodes that fail.
         env_config: cameras, image size and render quality.
         controller: position controller (default gains if ``None``).
         torch_threads: ``torch.set_num_threads`` in each worker process
@@ -273,7 +310,8 @@ def evaluate_task(
 
     Returns:
         :meth:`TaskEvaluation.to_dict`: task, episodes, successes,
-        success_rate, seeds, steps, success_steps, videos (paths).
+        success_rate, seeds, steps, success_steps, videos (paths), diagnostics (one record
+        per episode, :mod:`.phases`).
     """
     validate_task(task)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
@@ -284,18 +322,23 @@ def evaluate_task(
         raise ValueError("videos > 0 needs a video_dir")
     if video_format not in ("gif", "mp4"):
         raise ValueError(f"video_format must be 'gif' or 'mp4', got {video_format!r}")
+    _check_choice("videos_of", videos_of, VIDEOS_OF)
     # Validated once, here, rather than in every worker.
     config = RolloutConfig(nhist=nhist, horizon=horizon, replan_every=replan_every,
                            steps_per_waypoint=steps_per_waypoint, max_steps=max_steps, device=device)
+    failures = videos_of == "failures"
     job = _EpisodeJob(task=task, config=config, env_config=env_config or EnvConfig(),
-                      controller=controller or PositionController())
+                      controller=controller or PositionController(),
+                      video_frames="planning_steps" if failures else "every_step", failures_only=failures)
     seeds = [episode_seed("eval", seed, i) for i in range(episodes)]
-    record = [i < videos for i in range(episodes)]
+    # Whether an episode fails is known at its end only: film all of them, keep the failed.
+    record = [bool(videos) and (failures or i < videos) for i in range(episodes)]
     if workers == 1:
         results = _evaluate_here(predictor_factory, job, seeds, record, progress)
     else:
         results = _evaluate_in_workers(predictor_factory, job, seeds, record, workers, torch_threads, progress)
-    paths = _save_videos(results, task, video_dir, video_format) if videos else []
+    fps = VIDEO_FPS / replan_every if failures else VIDEO_FPS  # the same 4x slow motion
+    paths = _save_videos(results, task, video_dir, video_format, limit=videos, fps=fps) if videos else []
     successes = sum(bool(r["success"]) for r in results)
     return TaskEvaluation(
         task=task,
@@ -306,6 +349,7 @@ def evaluate_task(
         steps=[int(r["steps"]) for r in results],
         success_steps=[r["success_step"] for r in results],
         videos=paths,
+        diagnostics=[r["diagnostics"] for r in results],
     ).to_dict()
 
 
@@ -317,12 +361,17 @@ class _EpisodeJob:
     config: RolloutConfig
     env_config: EnvConfig
     controller: PositionController
+    video_frames: str = "every_step"
+    failures_only: bool = False  # drop the frames of successful episodes (in the worker: less to send)
 
     def run(self, env: MetaWorldEnv, predictor: Predictor, seed: int, record_video: bool) -> dict[str, Any]:
         if env.task != self.task:
             raise ValueError(f"the env given is for task {env.task!r}, not {self.task!r}")
-        return _run(env, predictor, seed=seed, config=self.config, controller=self.controller,
-                    record_video=record_video)
+        result = _run(env, predictor, seed=seed, config=self.config, controller=self.controller,
+                      record_video=record_video, video_frames=self.video_frames)
+        if self.failures_only and result["success"]:
+            result.pop("frames", None)
+        return result
 
 
 def _progress(total: int, task: str, enabled: bool) -> Any:
@@ -389,17 +438,24 @@ def _evaluate_in_workers(
     return [r for r in results if r is not None]
 
 
-def _save_videos(results: list[dict[str, Any]], task: str, video_dir: str | os.PathLike | None, fmt: str) -> list[str]:
+def _save_videos(results: list[dict[str, Any]], task: str, video_dir: str | os.PathLike | None, fmt: str, *,
+                 limit: int, fps: float) -> list[str]:
+    """Write the frames of (at most ``limit``) episodes that have them; a failure's name says the
+    phase it ended in (``..._failure-transport.gif``)."""
     from patchalign.envs.video import save_video
 
     assert video_dir is not None
     paths = []
     for index, result in enumerate(results):
         frames = result.pop("frames", None)
-        if frames is None:
+        if frames is None or len(paths) >= limit:
             continue
-        outcome = "success" if result["success"] else "failure"
+        outcome = "success" if result["success"] else f"failure-{result['diagnostics']['phase']}"
         name = f"{task}_ep{index:03d}_seed{result['seed']}_{outcome}.{fmt}"
-        # Meta-World runs at 80 Hz; a 20 fps video plays 4x slower, easier to follow.
-        paths.append(str(save_video(frames, Path(video_dir) / name, fps=20)))
+        paths.append(str(save_video(frames, Path(video_dir) / name, fps=fps)))
     return paths
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
