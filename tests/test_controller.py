@@ -297,6 +297,37 @@ def test_evaluate_task_uses_eval_seeds_and_counts_successes(mw, tmp_path):
 
 
 @pytest.mark.metaworld
+def test_videos_of_failures_keep_the_planning_frames_of_failed_episodes(mw, tmp_path, monkeypatch):
+    """``videos_of="failures"``: every episode is filmed from the frames its policy planned from
+    (plus its last state), only the failed ones are written, at most ``videos`` of them, and the
+    name says where each ended."""
+    import patchalign.envs.video as video
+    from patchalign.envs.metaworld.rollout import EnvConfig, evaluate_task
+
+    written = []
+    save = video.save_video
+
+    def save_and_count(frames, path, *, fps):
+        written.append((len(frames), fps))
+        return save(frames, path, fps=fps)
+
+    # Counted before the GIF writer merges identical frames (a predictor holding still).
+    monkeypatch.setattr(video, "save_video", save_and_count)
+    result = evaluate_task(make_hold_predictor, "pick-place-v3", episodes=2, seed=0, nhist=2, horizon=4,
+                           replan_every=4, max_steps=10, env_config=EnvConfig(image_size=32), videos=1,
+                           video_dir=tmp_path, videos_of="failures")
+    assert result["successes"] == 0 and len(result["videos"]) == 1
+    assert result["videos"][0].endswith("_ep000_seed1000000_failure-approach.gif")
+    assert [d["phase"] for d in result["diagnostics"]] == ["approach", "approach"]
+    # Plans at steps 0, 4 and 8 (three frames: the reset's and after steps 4 and 8), then the
+    # last state after step 10, which no plan saw; played at the same 4x slow motion (20 / 4 fps).
+    assert written == [(4, 5.0)]
+    with pytest.raises(ValueError, match="videos_of must be one of"):
+        evaluate_task(make_hold_predictor, "pick-place-v3", episodes=1, seed=0, nhist=2, horizon=4,
+                      replan_every=4, videos=1, video_dir=tmp_path, videos_of="all")
+
+
+@pytest.mark.metaworld
 @pytest.mark.slow  # starts two worker processes (each imports torch and metaworld)
 def test_parallel_evaluation_matches_sequential(mw):
     from patchalign.envs.metaworld.rollout import EnvConfig, evaluate_task

@@ -53,6 +53,35 @@ def test_the_oracle_command_reports_the_ceiling_of_a_preset(tmp_path):
     assert run["expert_successes"] == 2 and results["tasks"]["reach-v3"]["successes"] == [1.0]
 
 
+def test_the_ceilings_episode_records_say_success_with_sensible_distances(tmp_path):
+    """One ceiling episode of push-wall through ``patchalign eval --oracle``: its record says
+    success, reached in order (near the puck, moved it, within the last centimetres, within the
+    7 cm tolerance at the success step), with the puck at the goal and the hand at the puck;
+    ``patchalign failures`` reads the report."""
+    pytest.importorskip("metaworld")
+    out = tmp_path / "ceiling"
+    cmd = [sys.executable, "-m", "patchalign", "eval", "--oracle", "--preset", "metaworld_cpu",
+           "--set", "model.image_size=48", "--tasks", "push-wall-v3", "--episodes", "1", "--seeds", "0",
+           "--max-steps", "200", "--videos", "1", "--videos-of", "failures", "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    run = json.loads((out / "results.json").read_text())["tasks"]["push-wall-v3"]["runs"][0]
+    (record,) = run["diagnostics"]
+    assert run["success_steps"][0] is not None and run["videos"] == []  # a success: no failure to film
+    assert record["phase"] == "success" and record["rule"] == "push-wall-v3" and record["family"] == "push"
+    assert record["near_step"] < record["grasp_step"] < record["close_step"] <= record["within_tolerance_step"]
+    assert record["within_tolerance_step"] == run["success_steps"][0]
+    assert record["final_object_to_goal"] <= 0.07 and record["final_object_to_goal"] == record["min_object_to_goal"]
+    assert record["final_object_to_goal"] == pytest.approx(record["info_final"]["obj_to_target"], abs=1e-4)
+    assert record["final_hand_to_object"] < 0.03 and record["gripper_closed_step"] is not None
+    puck, goal = record["final_object"], record["final_goal"]
+    assert sum((a - b) ** 2 for a, b in zip(puck, goal)) ** 0.5 <= 0.07 + 1e-3
+    done = subprocess.run([sys.executable, "-m", "patchalign", "failures", "--results", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "| push-wall-v3 | 1/1 | 0 |" in done.stdout and (out / "failures.json").is_file()
+
+
 def test_the_oracle_command_refuses_a_checkpoint_and_other_benchmarks():
     from patchalign.apps.evaluate import main_eval_args, run_eval
 

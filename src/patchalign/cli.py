@@ -22,6 +22,7 @@ _COMMAND_MODULES = (
     "patchalign.apps.evaluate",  # eval
     "patchalign.apps.ablate",  # ablate
     "patchalign.apps.curve",  # curve
+    "patchalign.apps.failures",  # failures
     "patchalign.apps.viz",  # viz
     "patchalign.apps.bench",  # bench
     "patchalign.apps.demo",  # demo

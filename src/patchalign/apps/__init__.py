@@ -9,6 +9,7 @@ module             command
 :mod:`.evaluate`   ``patchalign eval``: Meta-World, RLBench, CALVIN, the closed-loop ceiling
 :mod:`.ablate`     ``patchalign ablate``: every fusion variant on the same data (Table III)
 :mod:`.curve`      ``patchalign curve``: success against training step
+:mod:`.failures`   ``patchalign failures``: where failed Meta-World episodes ended, per task
 :mod:`.viz`        ``patchalign viz``: patches, regions, attention
 :mod:`.bench`      ``patchalign bench``: what a step, a prediction, the point ops cost
 :mod:`.demo`       ``patchalign demo``: the CPU demo (collect, train two variants, evaluate)

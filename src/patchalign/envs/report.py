@@ -12,7 +12,10 @@ Input (what the RLBench, CALVIN and Meta-World evaluations produce)::
     }
 
 ``successes`` are per-seed success rates in [0, 1], one per entry of
-``seeds``. The aggregation follows the paper's tables (method spec §7): the
+``seeds``. A task may carry per-episode detail in ``runs`` (Meta-World: one run per seed, with
+``diagnostics``, one record per episode saying the phase it ended in, see
+:mod:`patchalign.envs.metaworld.phases`); the markdown then counts the failed episodes by the
+phase they ended in. Everything else in a task's entry is kept as it is and not needed. The aggregation follows the paper's tables (method spec §7): the
 score of a task is its mean over seeds, the headline number is the mean over
 tasks, and the ± is the population standard deviation over seeds (ddof = 0:
 the paper's Table I numbers are consistent with it, e.g. 84/80/84 -> 82.7 ±
@@ -139,7 +142,34 @@ def render_markdown(results: Mapping[str, Any], *, title: str) -> str:
     episodes = {s.episodes for s in agg.tasks if s.episodes is not None}
     if episodes:
         lines += ["", f"Episodes per task and seed: {', '.join(str(e) for e in sorted(episodes))}."]
+    lines += _ending_phase_lines(results["tasks"])
     return "\n".join(lines) + "\n"
+
+
+def _episode_records(entry: Any) -> list[Mapping[str, Any]]:
+    runs = entry.get("runs") if isinstance(entry, Mapping) else None
+    if not isinstance(runs, list):
+        return []
+    return [d for run in runs if isinstance(run, Mapping) for d in (run.get("diagnostics") or [])
+            if isinstance(d, Mapping) and "phase" in d]
+
+
+def _ending_phase_lines(tasks: Mapping[str, Any]) -> list[str]:
+    """A table of the failed episodes by the phase they ended in, for the tasks whose episodes
+    have records (none for reports without them)."""
+    records = {task: _episode_records(entry) for task, entry in tasks.items()}
+    if not any(records.values()):
+        return []
+    from patchalign.envs.metaworld.phases import PHASES, count_endings
+
+    failed = [p for p in PHASES if p != "success"]
+    lines = ["", "Failed episodes by the phase they ended in (`patchalign failures` has the details):", "",
+             "| task | failed | " + " | ".join(failed) + " |", "|---|" + "---:|" * (len(failed) + 1)]
+    for task, rows in records.items():
+        if rows:
+            counts = count_endings(rows)
+            lines.append(f"| {task} | {sum(counts[p] for p in failed)} | " + " | ".join(str(counts[p]) for p in failed) + " |")
+    return lines
 
 
 def _results_json(results: Mapping[str, Any]) -> dict[str, Any]:

@@ -12,6 +12,8 @@
   :mod:`patchalign.envs.runner`), in parallel workers.
 - :mod:`.evaluate`: a checkpoint or the ceiling on a task list, in the report format.
 - :mod:`.oracle`: the closed-loop ceiling, a perfect learner of the training target.
+- :mod:`.phases`: what an episode did, from the simulator's state (the phase it ended in).
+- :mod:`.failures`: the failure report over evaluations (``patchalign failures``).
 - :mod:`.defaults`: the view, image size and target, each defaulted once.
 - :mod:`.seeds`: the disjoint seed spaces of collection and evaluation.
 - :mod:`.cli`: ``patchalign collect metaworld``.

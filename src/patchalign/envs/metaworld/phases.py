@@ -76,7 +76,7 @@ import numpy as np
 from patchalign.envs.metaworld.tasks import validate_task
 
 __all__ = [
-    "CLOSED_OPENNESS", "FAMILIES", "MOVE_THRESHOLD", "PHASES", "PLACE_MARGIN", "PHASE_RULES",
+    "CLOSED_OPENNESS", "FAMILIES", "count_endings", "tracker_for", "MOVE_THRESHOLD", "PHASES", "PLACE_MARGIN", "PHASE_RULES",
     "PhaseRule", "PhaseTracker", "StepState", "ending_phase", "phase_rule",
 ]
 
@@ -325,6 +325,16 @@ class PhaseTracker:
             "held_at_end": self._held if self.rule.family == "grasp" else None,
             "info_final": info,
         }
+
+
+def count_endings(records: Iterable[Mapping[str, Any]]) -> dict[str, int]:
+    """How many of the episode ``records`` (:meth:`PhaseTracker.summary`) ended in each phase."""
+    counts = {phase: 0 for phase in PHASES}
+    for record in records:
+        phase = record.get("phase")
+        if phase in counts:
+            counts[phase] += 1
+    return counts
 
 
 def tracker_for(task: str) -> PhaseTracker:
