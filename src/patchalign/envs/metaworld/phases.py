@@ -29,9 +29,10 @@ Definitions, per task (:class:`PhaseRule`, the table :data:`PHASE_RULES`):
   (``state[4:7]``, the body each env's reward treats as "obj"); *goal*: ``state[36:39]``.
 - *near*: hand-to-object distance <= ``near``. Meta-World's ``near_object`` threshold (3 cm;
   5 cm for basketball), except where the object's reference point is not where it is held or
-  pushed, so that the expert itself does not get that close: the soccer ball (its centre is
-  2.6 cm behind the surface the fingers push; the expert stays 3.8 cm away), the hammer
-  (its body centre lies off the handle; the expert holds it 2.6-3 cm away) and the box lid.
+  pushed, so that the expert itself does not always come that close: the soccer ball (its centre is
+  2.6 cm behind the surface the fingers push; the expert comes no closer than 3.1 cm), the
+  hammer (its body centre lies off the handle; the expert holds it 2.6-3 cm away) and the
+  box lid (its body centre lies below the handle; held 2-3.5 cm away).
 - *grasped* (grasp family: basketball, bin-picking, box-close, hammer, peg-insert-side and
   the other pick tasks): near, the gripper closed (openness < :data:`CLOSED_OPENNESS`) and the
   object lifted by ``lift`` above its height at the step it was first near. Meta-World's own
@@ -68,7 +69,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -76,8 +77,8 @@ import numpy as np
 from patchalign.envs.metaworld.tasks import validate_task
 
 __all__ = [
-    "CLOSED_OPENNESS", "FAMILIES", "count_endings", "tracker_for", "MOVE_THRESHOLD", "PHASES", "PLACE_MARGIN", "PHASE_RULES",
-    "PhaseRule", "PhaseTracker", "StepState", "ending_phase", "phase_rule",
+    "CLOSED_OPENNESS", "FAMILIES", "MOVE_THRESHOLD", "PHASES", "PHASE_RULES", "PLACE_MARGIN", "PhaseRule",
+    "PhaseTracker", "StepState", "count_endings", "ending_phase", "phase_rule", "tracker_for",
 ]
 
 # In order of progress; an episode ends in the furthest it reached.
@@ -132,13 +133,15 @@ class PhaseRule:
 PHASE_RULES: dict[str, PhaseRule] = {
     "basketball-v3": PhaseRule("grasp", near=0.05, tolerance=0.08, lift=0.03),
     "bin-picking-v3": PhaseRule("grasp", near=0.03, tolerance=0.05),
-    # The lid's body centre sits below its handle; the expert holds it 2.2-2.5 cm away.
+    # The lid's body centre sits below its handle; the expert holds it 2-3.5 cm away.
     "box-close-v3": PhaseRule("grasp", near=0.04, tolerance=0.08, goal_distance="object"),
     "coffee-pull-v3": PhaseRule("push", near=0.03, tolerance=0.07),
     "coffee-push-v3": PhaseRule("push", near=0.03, tolerance=0.07),
+    # Success is the nail driven (NailSlideJoint > 0.09 of its 0.1 m): the nail's distance.
     "hammer-v3": PhaseRule("grasp", near=0.04, tolerance=0.01, goal_distance="second_object"),
     "peg-insert-side-v3": PhaseRule("grasp", near=0.03, tolerance=0.07, lift=0.01),
     "push-wall-v3": PhaseRule("push", near=0.03, tolerance=0.07),
+    # The ball's centre is 2.6 cm inside it: the expert pushes from 3.1-3.8 cm.
     "soccer-v3": PhaseRule("push", near=0.05, tolerance=0.07),
     "sweep-v3": PhaseRule("push", near=0.03, tolerance=0.05),
     "sweep-into-v3": PhaseRule("push", near=0.03, tolerance=0.05),
@@ -296,12 +299,12 @@ class PhaseTracker:
         self._last, self._last_goal, self._steps = state, goal, step + 1
 
     def summary(self, *, success: bool) -> dict[str, Any]:
-        """The episode's record (JSON-ready; distances in m, rounded to 0.1 mm)."""
+        """The episode's record (JSON-ready; distances in m and info values rounded to 1e-4)."""
         if not self._started:
             raise RuntimeError("PhaseTracker.summary before start")
         last = self._last
         hand, obj = np.asarray(last.hand, dtype=np.float64), np.asarray(last.obj, dtype=np.float64)
-        info = {str(k): v for k, v in ((k, _number(v)) for k, v in last.info.items()) if v is not None}
+        info = {str(k): round(v, 4) for k, v in ((k, _number(v)) for k, v in last.info.items()) if v is not None}
         return {
             "phase": ending_phase(success=success, near_step=self.near_step, grasp_step=self.grasp_step,
                                   close_step=self.close_step),
@@ -341,8 +344,3 @@ def tracker_for(task: str) -> PhaseTracker:
     """A :class:`PhaseTracker` with ``task``'s rule (named ``task``, or ``"generic"``)."""
     rule = phase_rule(task)
     return PhaseTracker(rule, name="generic" if rule.generic else task)
-
-
-def rules_table() -> dict[str, dict[str, Any]]:
-    """:data:`PHASE_RULES` as JSON-ready dicts (what a report states it used)."""
-    return {task: asdict(rule) for task, rule in PHASE_RULES.items()}
