@@ -62,9 +62,13 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
                        video_format: str, device: str, precision: str, sampler: str | None,
                        num_inference_steps: int | None, progress: bool = True,
                        max_steps: int | None = None, compile_policy: bool = False,
-                       oracle_config: dict[str, Any] | None = None,
+                       oracle_config: dict[str, Any] | None = None, videos_of: str = "first",
                        batch_episodes: int = METAWORLD_BATCH_EPISODES) -> dict[str, Any]:
     """Success of a checkpoint on Meta-World tasks; results in the report format.
+
+    Each task's ``runs`` (one per seed, :func:`~.rollout.evaluate_task`) carry one
+    ``diagnostics`` record per episode (:mod:`.phases`); ``videos_of`` says which episodes of
+    the first seed are filmed (``"first"`` or ``"failures"``, up to ``videos`` per task).
 
     With ``checkpoint=None`` and ``oracle_config`` (a train config dict, e.g. a preset's), the
     closed-loop ceiling is evaluated instead: :class:`~patchalign.envs.metaworld.oracle.ExpertOracle`
@@ -91,6 +95,8 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
     if oracle_config is not None or workers > 1:
         batch_episodes = 1
     meta["batch_episodes"] = batch_episodes
+    if videos:
+        meta["videos_of"] = videos_of
     if oracle_config is None:
         from patchalign.precision import resolve_precision
 
@@ -117,6 +123,7 @@ def evaluate_metaworld(checkpoint: Path | None, *, tasks: list[str], episodes: i
                 factory, task, episodes=episodes, seed=seed,
                 nhist=settings.nhist, horizon=horizon, replan_every=replan, workers=workers,
                 videos=videos if seed == seeds[0] else 0, video_dir=video_dir, video_format=video_format,
+                videos_of=videos_of,
                 env_config=settings.env_config, device=device, progress=progress, controller=settings.controller,
                 batch_episodes=batch_episodes, **({"max_steps": max_steps} if max_steps else {}),
             )

@@ -19,6 +19,12 @@ An episode counts as a success at the first step where Meta-World reports
 ``info["success"]``; it then ends. Evaluation seeds come from
 :func:`~.seeds.episode_seed` with purpose ``"eval"``, never overlapping the
 demonstration seeds.
+
+Every episode also records what it did, from the simulator's state (``"diagnostics"``, see
+:mod:`.phases`: the step each phase was first reached, the phase it ended in, final and
+closest distances). Videos are of the first episodes (every step rendered) or of the failed
+ones (``videos_of="failures"``: the frames the policy planned from, which are rendered anyway,
+kept for the episodes that fail).
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ import numpy as np
 from patchalign.envs.metaworld.controller import PositionController
 from patchalign.envs.metaworld.defaults import DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE
 from patchalign.envs.metaworld.env import MAX_EPISODE_STEPS, MetaWorldEnv
+from patchalign.envs.metaworld.phases import StepState, tracker_for
 from patchalign.envs.metaworld.seeds import episode_seed
 from patchalign.envs.metaworld.tasks import region_floor, validate_task
 from patchalign.envs.runner import EpisodeResult, StepOutcome, run_closed_loop, run_closed_loop_batch
@@ -44,6 +51,14 @@ from patchalign.errors import InvalidInputError
 from patchalign.policy.closed_loop import ClosedLoop, Observation, Predictor
 
 logger = logging.getLogger(__name__)
+
+# Which frames a video keeps: every env step (rendered for the video), or the steps the policy
+# plans from (rendered anyway).
+VIDEO_FRAMES = ("every_step", "planning_steps")
+# Which episodes of an evaluation are filmed: the first ``videos``, or the first ``videos`` failed.
+VIDEOS_OF = ("first", "failures")
+# Meta-World runs at 80 Hz; a video of every step at 20 fps plays 4x slower, easier to follow.
+VIDEO_FPS = 20
 
 
 @dataclass(frozen=True)
@@ -117,6 +132,7 @@ def run_episode(
     env: MetaWorldEnv | None = None,
     env_config: EnvConfig | None = None,
     device: str = "cpu",
+    video_frames: str = "every_step",
 ) -> dict[str, Any]:
     """Run one closed-loop episode.
 
@@ -129,19 +145,22 @@ def run_episode(
         seed: the env seed of this episode (e.g. ``episode_seed("eval", s, i)``).
         nhist, horizon, replan_every, max_steps, steps_per_waypoint, device:
             see :class:`RolloutConfig`.
-        record_video: keep the first camera's frame of every step.
+        record_video: keep frames of the first camera.
         controller: tracks the planned positions; default gains if ``None``.
         env: an env of ``task`` to reuse (its cameras are the policy's input);
             one is built from ``env_config`` (and closed) when ``None``.
         env_config: cameras, image size, render quality of a new env.
+        video_frames: ``"every_step"`` (the reset's frame and every step's, each rendered) or
+            ``"planning_steps"`` (the frames the predictor is given: no extra rendering).
 
     Returns:
         ``{"task", "seed", "success" (bool), "steps" (env steps taken),
         "success_step" (step index of the success or None), "predictions"
-        (predictor calls)}``, plus ``"frames"`` ``(T, H, W, 3)`` uint8 when
-        ``record_video``.
+        (predictor calls), "diagnostics" (what the episode did, :mod:`.phases`)}``, plus
+        ``"frames"`` ``(T, H, W, 3)`` uint8 when ``record_video``.
     """
     validate_task(task)
+    _check_choice("video_frames", video_frames, VIDEO_FRAMES)
     config = RolloutConfig(
         nhist=nhist,
         horizon=horizon,
@@ -157,7 +176,8 @@ def run_episode(
     elif env.task != task:
         raise ValueError(f"the env given is for task {env.task!r}, not {task!r}")
     try:
-        return _run(env, predictor, seed=seed, config=config, controller=controller, record_video=record_video)
+        return _run(env, predictor, seed=seed, config=config, controller=controller, record_video=record_video,
+                    video_frames=video_frames)
     finally:
         if own_env:
             env.close()
@@ -171,15 +191,19 @@ def _run(
     config: RolloutConfig,
     controller: PositionController,
     record_video: bool,
+    video_frames: str = "every_step",
 ) -> dict[str, Any]:
-    episode = _Episode(env, predictor, seed=seed, config=config, controller=controller, record_video=record_video)
+    episode = _Episode(env, predictor, seed=seed, config=config, controller=controller, record_video=record_video,
+                       video_frames=video_frames)
     return episode.result(run_closed_loop(episode.policy, episode.step, episode.first, max_steps=episode.max_steps))
 
 
 def _run_batch(envs: list[MetaWorldEnv], predictor: Predictor, *, seeds: list[int], config: RolloutConfig,
-               controller: PositionController, record: list[bool]) -> list[dict[str, Any]]:
+               controller: PositionController, record: list[bool], video_frames: str = "every_step",
+               ) -> list[dict[str, Any]]:
     """One episode per env, in lockstep, their plans predicted in one batch (run_closed_loop_batch)."""
-    episodes = [_Episode(env, predictor, seed=seed, config=config, controller=controller, record_video=rec)
+    episodes = [_Episode(env, predictor, seed=seed, config=config, controller=controller, record_video=rec,
+                         video_frames=video_frames)
                 for env, seed, rec in zip(envs, seeds, record)]
     outcomes = run_closed_loop_batch([e.policy for e in episodes], [e.step for e in episodes],
                                      [e.first for e in episodes], predictor, max_steps=episodes[0].max_steps)
@@ -188,10 +212,11 @@ def _run_batch(envs: list[MetaWorldEnv], predictor: Predictor, *, seeds: list[in
 
 class _Episode:
     """One reset episode of ``env``: its closed-loop policy, step function and first observation,
-    and the result dict of its outcome (what :func:`run_episode` returns)."""
+    its phase tracker (:mod:`.phases`), and the result dict of its outcome (what
+    :func:`run_episode` returns)."""
 
     def __init__(self, env: MetaWorldEnv, predictor: Predictor, *, seed: int, config: RolloutConfig,
-                 controller: PositionController, record_video: bool) -> None:
+                 controller: PositionController, record_video: bool, video_frames: str = "every_step") -> None:
         self.env, self.seed, self.record_video = env, int(seed), record_video
         self.policy = ClosedLoop(predictor, nhist=config.nhist, horizon=config.horizon,
                                  replan_every=config.replan_every, steps_per_waypoint=config.steps_per_waypoint,
@@ -206,6 +231,10 @@ class _Episode:
             # A privileged predictor (the closed-loop ceiling, .oracle) follows the episode itself.
             bind(env, self.executed)
         self.frames = [obs["rgb"][0].transpose(1, 2, 0)] if record_video else []
+        self.every_frame = record_video and video_frames == "every_step"
+        self.filmed = record_video  # whether the last state is in the video
+        self.tracker = tracker_for(env.task)
+        self.tracker.start(StepState.from_env(env, obs["proprio"]))
         self.floor = region_floor(env.task)
         self.first = self.observation(obs)
 
@@ -218,13 +247,18 @@ class _Episode:
         env = self.env
         action = self.controller(env.tcp_setpoint, pose[:3], pose[7])
         # Render only what the predictor (next plan) or the video will see.
-        raw, _, success, truncated = env.step(action, render=self.record_video or images)
+        raw, _, success, truncated = env.step(action, render=self.every_frame or images)
         self.executed.append(action)
-        if self.record_video:
+        self.tracker.update(env.steps - 1, StepState.from_env(env, raw["proprio"]))
+        self.filmed = self.every_frame or (self.record_video and images)
+        if self.filmed:
             self.frames.append(raw["rgb"][0].transpose(1, 2, 0))
         return StepOutcome(self.observation(raw), success=bool(success), done=bool(truncated), reason="truncated")
 
     def result(self, outcome: EpisodeResult) -> dict[str, Any]:
+        if self.record_video and not self.filmed:
+            # The last state, which no plan looked at: one frame, so the video shows how it ended.
+            self.frames.append(self.env.observe()["rgb"][0].transpose(1, 2, 0))
         result: dict[str, Any] = {
             "task": self.env.task,
             "seed": self.seed,
@@ -232,6 +266,7 @@ class _Episode:
             "steps": outcome.steps,
             "success_step": outcome.steps - 1 if outcome.success else None,
             "predictions": self.policy.predictions,
+            "diagnostics": self.tracker.summary(success=outcome.success),
         }
         if self.record_video:
             result["frames"] = np.stack(self.frames)
@@ -251,6 +286,7 @@ class TaskEvaluation:
     steps: list[int]
     success_steps: list[int | None]
     videos: list[str] = field(default_factory=list)
+    diagnostics: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -271,6 +307,7 @@ def evaluate_task(
     videos: int = 0,
     video_dir: str | os.PathLike | None = None,
     video_format: str = "gif",
+    videos_of: str = "first",
     env_config: EnvConfig | None = None,
     controller: PositionController | None = None,
     device: str = "cpu",
@@ -293,8 +330,12 @@ def evaluate_task(
         workers: processes running episodes in parallel (1 = in this process).
             Workers are started with "forkserver" (or "spawn"), never "fork",
             so no OpenGL or torch state is inherited.
-        videos: record the first ``videos`` episodes into ``video_dir``.
+        videos: record ``videos`` episodes into ``video_dir``.
         video_format: ``"gif"`` or ``"mp4"``.
+        videos_of: ``"first"``: the first ``videos`` episodes, every step rendered;
+            ``"failures"``: the first ``videos`` episodes that fail, from the frames the policy
+            planned from (every ``replan_every`` steps; rendered anyway, so filming costs no
+            rendering), kept only for the episodes that fail.
         env_config: cameras, image size and render quality.
         controller: position controller (default gains if ``None``).
         torch_threads: ``torch.set_num_threads`` in each worker process
@@ -307,7 +348,8 @@ def evaluate_task(
 
     Returns:
         :meth:`TaskEvaluation.to_dict`: task, episodes, successes,
-        success_rate, seeds, steps, success_steps, videos (paths).
+        success_rate, seeds, steps, success_steps, videos (paths), diagnostics (one record
+        per episode, :mod:`.phases`).
     """
     validate_task(task)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
@@ -322,18 +364,23 @@ def evaluate_task(
         raise InvalidInputError("batch_episodes > 1 runs the episodes in this process: use workers=1")
     if video_format not in ("gif", "mp4"):
         raise InvalidInputError(f"video_format must be 'gif' or 'mp4', got {video_format!r}")
+    _check_choice("videos_of", videos_of, VIDEOS_OF)
     # Validated once, here, rather than in every worker.
     config = RolloutConfig(nhist=nhist, horizon=horizon, replan_every=replan_every,
                            steps_per_waypoint=steps_per_waypoint, max_steps=max_steps, device=device)
+    failures = videos_of == "failures"
     job = _EpisodeJob(task=task, config=config, env_config=env_config or EnvConfig(),
-                      controller=controller or PositionController())
+                      controller=controller or PositionController(),
+                      video_frames="planning_steps" if failures else "every_step", failures_only=failures)
     seeds = [episode_seed("eval", seed, i) for i in range(episodes)]
-    record = [i < videos for i in range(episodes)]
+    # Whether an episode fails is known at its end only: film all of them, keep the failed.
+    record = [bool(videos) and (failures or i < videos) for i in range(episodes)]
     if workers == 1:
         results = _evaluate_here(predictor_factory, job, seeds, record, progress, batch_episodes)
     else:
         results = _evaluate_in_workers(predictor_factory, job, seeds, record, workers, torch_threads, progress)
-    paths = _save_videos(results, task, video_dir, video_format) if videos else []
+    fps = VIDEO_FPS / replan_every if failures else VIDEO_FPS  # the same 4x slow motion
+    paths = _save_videos(results, task, video_dir, video_format, limit=videos, fps=fps) if videos else []
     successes = sum(bool(r["success"]) for r in results)
     return TaskEvaluation(
         task=task,
@@ -344,6 +391,7 @@ def evaluate_task(
         steps=[int(r["steps"]) for r in results],
         success_steps=[r["success_step"] for r in results],
         videos=paths,
+        diagnostics=[r["diagnostics"] for r in results],
     ).to_dict()
 
 
@@ -355,12 +403,29 @@ class _EpisodeJob:
     config: RolloutConfig
     env_config: EnvConfig
     controller: PositionController
+    video_frames: str = "every_step"
+    failures_only: bool = False  # drop the frames of successful episodes (in the worker: less to send)
 
     def run(self, env: MetaWorldEnv, predictor: Predictor, seed: int, record_video: bool) -> dict[str, Any]:
         if env.task != self.task:
             raise ValueError(f"the env given is for task {env.task!r}, not {self.task!r}")
-        return _run(env, predictor, seed=seed, config=self.config, controller=self.controller,
-                    record_video=record_video)
+        result = _run(env, predictor, seed=seed, config=self.config, controller=self.controller,
+                      record_video=record_video, video_frames=self.video_frames)
+        return self._kept(result)
+
+    def run_batch(self, envs: list[MetaWorldEnv], predictor: Predictor, seeds: list[int],
+                  record: list[bool]) -> list[dict[str, Any]]:
+        """:meth:`run` for one episode per env, in lockstep (:func:`_run_batch`)."""
+        if any(env.task != self.task for env in envs):
+            raise ValueError(f"the envs given are not all for task {self.task!r}")
+        results = _run_batch(envs, predictor, seeds=seeds, config=self.config, controller=self.controller,
+                             record=record, video_frames=self.video_frames)
+        return [self._kept(r) for r in results]
+
+    def _kept(self, result: dict[str, Any]) -> dict[str, Any]:
+        if self.failures_only and result["success"]:
+            result.pop("frames", None)
+        return result
 
 
 def _progress(total: int, task: str, enabled: bool) -> Any:
@@ -386,8 +451,7 @@ def _evaluate_here(
             if size == 1:
                 results.append(job.run(envs[0], predictor, chunk[0], recs[0]))
             else:
-                results.extend(_run_batch(envs[:len(chunk)], predictor, seeds=chunk, config=job.config,
-                                          controller=job.controller, record=recs))
+                results.extend(job.run_batch(envs[:len(chunk)], predictor, chunk, recs))
             bar.update(len(chunk))
             bar.set_postfix(success=sum(r["success"] for r in results))
     return results
@@ -438,17 +502,24 @@ def _evaluate_in_workers(
     return [r for r in results if r is not None]
 
 
-def _save_videos(results: list[dict[str, Any]], task: str, video_dir: str | os.PathLike | None, fmt: str) -> list[str]:
+def _save_videos(results: list[dict[str, Any]], task: str, video_dir: str | os.PathLike | None, fmt: str, *,
+                 limit: int, fps: float) -> list[str]:
+    """Write the frames of (at most ``limit``) episodes that have them; a failure's name says the
+    phase it ended in (``..._failure-transport.gif``)."""
     from patchalign.envs.video import save_video
 
     assert video_dir is not None
     paths = []
     for index, result in enumerate(results):
         frames = result.pop("frames", None)
-        if frames is None:
+        if frames is None or len(paths) >= limit:
             continue
-        outcome = "success" if result["success"] else "failure"
+        outcome = "success" if result["success"] else f"failure-{result['diagnostics']['phase']}"
         name = f"{task}_ep{index:03d}_seed{result['seed']}_{outcome}.{fmt}"
-        # Meta-World runs at 80 Hz; a 20 fps video plays 4x slower, easier to follow.
-        paths.append(str(save_video(frames, Path(video_dir) / name, fps=20)))
+        paths.append(str(save_video(frames, Path(video_dir) / name, fps=fps)))
     return paths
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
