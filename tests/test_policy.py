@@ -284,3 +284,25 @@ def test_dropping_tokens_without_geometry_changes_nothing(monkeypatch, fusion):
     for key in loss_full:
         torch.testing.assert_close(loss_dropped[key], loss_full[key], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(action_dropped, action_full, rtol=1e-4, atol=1e-5)
+
+
+def test_per_sample_generators_make_each_plan_independent_of_its_batch_mates(small_policy):
+    """With one generator per sample, a sample's plan is what it would get alone from an
+    equally seeded generator: its point subset, its initial noise and DDIM's fresh noise of every
+    step (eta 1) all come from its own generator."""
+    cfg = small_policy.config
+    batch = make_batch(cfg, 3, seed=4)
+    batch = {k: v for k, v in batch.items() if k != "action"}
+    seeds = [11, 12, 13]
+    together = small_policy.predict_action(batch, sampler="ddim", num_inference_steps=3,
+                                           generator=[torch.Generator().manual_seed(s) for s in seeds])
+    for i, s in enumerate(seeds):
+        one = {k: (v[i:i + 1] if isinstance(v, torch.Tensor) else v[i:i + 1]) for k, v in batch.items()}
+        alone = small_policy.predict_action(one, sampler="ddim", num_inference_steps=3,
+                                            generator=[torch.Generator().manual_seed(s)])
+        torch.testing.assert_close(together[i:i + 1], alone, rtol=1e-4, atol=1e-5)
+    swapped = small_policy.predict_action(batch, sampler="ddim", num_inference_steps=3,
+                                          generator=[torch.Generator().manual_seed(s) for s in seeds[::-1]])
+    assert not torch.allclose(swapped[0], together[0])
+    with pytest.raises(ValueError, match="2 generators for a batch of 3"):
+        small_policy.predict_action(batch, generator=[torch.Generator(), torch.Generator()])

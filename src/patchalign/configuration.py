@@ -120,6 +120,9 @@ class PolicyConfig:
     """M: nearest neighbours grouped per center."""
     region_dim: int = 128
     """d_g: width of a region feature (*choice*)."""
+    region_hidden_dim: int = 64
+    """Width of the region PointNet's shared MLPs (its second stage is twice this; *choice*): most
+    of the geometric branch's arithmetic grows with its square."""
     pointnet_checkpoint_chunks: int = 8
     """Training only: run the region PointNet over this many chunks of groups, each under
     activation checkpointing (exact: groups are independent). Its (B, K, M, 128) activations
@@ -209,6 +212,7 @@ class PolicyConfig:
         for name in (
             "image_size", "num_cameras", "num_history", "horizon", "patch_stride", "embedding_dim",
             "max_instruction_tokens", "num_points", "region_stride", "region_size", "region_dim",
+            "region_hidden_dim",
             "num_heads", "num_train_timesteps", "ffn_multiplier",
         ):
             _positive(name, getattr(self, name))

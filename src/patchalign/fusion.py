@@ -235,10 +235,11 @@ class SceneFusion(nn.Module):
             self.regions = RegionEncoder(
                 num_points=config.num_points, num_regions=config.num_regions,
                 region_size=config.region_size, out_dim=dg, offset_scale=config.region_offset_scale,
-                checkpoint_chunks=config.pointnet_checkpoint_chunks,
+                hidden_dim=config.region_hidden_dim, checkpoint_chunks=config.pointnet_checkpoint_chunks,
             )
         if self.variant == "patch_grid":
-            self.window_pointnet = MiniPointNet(dg, checkpoint_chunks=config.pointnet_checkpoint_chunks)
+            self.window_pointnet = MiniPointNet(dg, config.region_hidden_dim,
+                                                checkpoint_chunks=config.pointnet_checkpoint_chunks)
             self.window_offset_scale = config.region_offset_scale
         if self.variant in ("patchalign", "patch_grid"):
             self.project = nn.Linear(c + dg, c)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from patchalign.policy.closed_loop import SAMPLING_GENERATORS
+
 
 class CheckpointPredictor:
     """Picklable ``batch -> (B, L, 8)`` predictor that loads a checkpoint on first use.
@@ -54,8 +56,11 @@ class CheckpointPredictor:
         from patchalign.precision import autocast
 
         policy = self.policy
+        # Episodes that bring their own generators (ClosedLoop with a sampling seed) sample from
+        # them; otherwise this process's one generator serves every call in turn.
+        generator = batch.get(SAMPLING_GENERATORS) or self._generator
         with autocast(self.precision, self.device):
-            return policy.predict_action(batch, generator=self._generator).float()
+            return policy.predict_action(batch, generator=generator).float()
 
     def __getstate__(self) -> dict[str, Any]:
         return {**self.__dict__, "_policy": None, "_generator": None}

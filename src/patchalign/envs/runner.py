@@ -99,9 +99,11 @@ def run_closed_loop_batch(policies: list[ClosedLoop], steps: list[StepFunction],
 
     Each episode is what :func:`run_closed_loop` runs (the same steps, the same end conditions);
     only the planning is shared, which on a CPU makes a policy's prediction several times cheaper
-    per episode than alone (a denoising step at batch 1 is op-overhead bound). The plans are draws
-    of the same policy; the sampling noise of one episode then depends on which episodes plan
-    beside it, so per-episode outcomes differ from a sequential run's (both are reproducible).
+    per episode than alone (a denoising step at batch 1 is op-overhead bound). Episodes whose
+    ClosedLoop has a sampling seed (``reset(sampling_seed=...)``, as the Meta-World rollout gives
+    each its env seed) draw their noise from their own generators, so each plans what it would plan
+    alone (up to float rounding of the batched arithmetic); without one, the predictor's shared
+    randomness makes an episode's noise depend on its batch-mates.
 
     Args:
         policies: reset :class:`ClosedLoop` s, one per episode (their own predictor is not called).

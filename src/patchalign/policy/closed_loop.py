@@ -28,6 +28,9 @@ from typing import Any
 import numpy as np
 
 Predictor = Callable[[dict[str, Any]], Any]
+# The batch key of the per-sample sampling generators a ClosedLoop with a sampling seed adds (a
+# list of torch.Generator, one per sample): predictors that sample draw each sample's noise there.
+SAMPLING_GENERATORS = "sampling_generators"
 
 __all__ = ["ClosedLoop", "Observation", "PoseHistory", "Predictor", "checked_prediction", "checked_predictions",
            "concat_batches", "observation_batch", "reset_predictor"]
@@ -227,14 +230,26 @@ class ClosedLoop:
         self._queue: deque[np.ndarray] = deque()
         self.predictions = 0
         self.last_plan: np.ndarray | None = None
+        self._generator: Any = None
 
-    def reset(self) -> None:
-        """Forget the episode: the history, the queued poses, the prediction count."""
+    def reset(self, *, sampling_seed: int | None = None) -> None:
+        """Forget the episode: the history, the queued poses, the prediction count.
+
+        ``sampling_seed``: give the episode its own sampling generator (in every batch it plans
+        from, :data:`SAMPLING_GENERATORS`), so its plans are a function of its seed and its own
+        observations, not of the episodes planned before or beside it. ``None``: the predictor's
+        own randomness.
+        """
         reset_predictor(self.predictor)
         self._history = None
         self._queue.clear()
         self.predictions = 0
         self.last_plan = None
+        self._generator = None
+        if sampling_seed is not None:
+            import torch
+
+            self._generator = torch.Generator(device=self.device).manual_seed(int(sampling_seed))
 
     @property
     def needs_images(self) -> bool:
@@ -267,7 +282,10 @@ class ClosedLoop:
             self._history.push(obs.pose)
         if self._queue:
             return None
-        return observation_batch(obs, self._history.array(), device=self.device, image_size=self.image_size)
+        batch = observation_batch(obs, self._history.array(), device=self.device, image_size=self.image_size)
+        if self._generator is not None:
+            batch[SAMPLING_GENERATORS] = [self._generator]
+        return batch
 
     def accept_plan(self, plan: np.ndarray) -> None:
         """Queue a checked ``(L, 8)`` plan (from :func:`checked_prediction(s) <checked_predictions>`)."""

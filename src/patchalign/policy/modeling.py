@@ -248,14 +248,16 @@ class PatchAlignPolicy(nn.Module):
         *,
         sampler: str | None = None,
         num_inference_steps: int | None = None,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | list[torch.Generator] | None = None,
         reuse_context: bool = True,
     ) -> torch.Tensor:
         """Sample actions ``(B, L, 8)``: xyz (m, world), unit quaternion xyzw, openness in [0, 1].
 
         Args:
             sampler / num_inference_steps: override the config's (``ddpm`` runs the full chain).
-            generator: for reproducible sampling noise.
+            generator: for reproducible sampling noise; a list of B generators draws each sample's
+                noise from its own (a sample's plan then does not depend on its batch-mates:
+                episodes evaluated together sample what they would sample alone).
             reuse_context: encode the observation once (default). ``False`` re-encodes it at
                 every denoising step (slow; exists to test that reuse changes nothing).
         """
@@ -273,17 +275,28 @@ class PatchAlignPolicy(nn.Module):
         # encoded context.
         fp32_steps = device.type == "cpu" and torch.is_autocast_enabled("cpu")
 
+        # Per-sample generators also draw each sample's point subset (the region branch's only
+        # randomness at inference); one generator or none leaves the subsets to torch's global RNG.
+        sample_generators = list(generator) if isinstance(generator, (list, tuple)) else None
+        if sample_generators is not None and len(sample_generators) != b:
+            raise ValueError(f"predict_action: {len(sample_generators)} generators for a batch of {b}")
+
         def observe() -> ExpertContext:
-            ctx = self.encode(batch)
+            ctx = self.encode(batch, sample_generators)
             return ctx.float() if fp32_steps else ctx
 
         steps_precision = torch.autocast("cpu", enabled=False) if fp32_steps else contextlib.nullcontext()
         ctx = observe()
         pos_sched, rot_sched = self.diffusion.samplers(kind, steps)
         step_options = {"eta": cfg.ddim_eta} if kind == "ddim" else {}
-        shape = (b, cfg.horizon)
-        xyz = torch.randn(*shape, 3, device=device, generator=generator)
-        rot = torch.randn(*shape, 6, device=device, generator=generator)
+        if isinstance(generator, (list, tuple)):
+            xyz = torch.stack([torch.randn(cfg.horizon, 3, device=device, generator=g) for g in generator])
+            rot = torch.stack([torch.randn(cfg.horizon, 6, device=device, generator=g) for g in generator])
+            generator = list(generator)  # diffusers' schedulers draw per sample from a list
+        else:
+            shape = (b, cfg.horizon)
+            xyz = torch.randn(*shape, 3, device=device, generator=generator)
+            rot = torch.randn(*shape, 6, device=device, generator=generator)
         openness_logit = None
         for t in pos_sched.timesteps:
             if not reuse_context:

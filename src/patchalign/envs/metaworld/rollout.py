@@ -221,7 +221,9 @@ class _Episode:
         self.policy = ClosedLoop(predictor, nhist=config.nhist, horizon=config.horizon,
                                  replan_every=config.replan_every, steps_per_waypoint=config.steps_per_waypoint,
                                  device=config.device)
-        self.policy.reset()
+        # Each episode samples from its own generator, seeded by its env seed: its outcome is a
+        # function of the checkpoint and the seed, alone or in lockstep with others.
+        self.policy.reset(sampling_seed=self.seed)
         self.max_steps = min(config.max_steps, env.max_steps)
         self.controller = controller
         obs = env.reset(seed=seed)
@@ -343,7 +345,9 @@ def evaluate_task(
         progress: show a progress bar.
         batch_episodes: run this many episodes in lockstep (one env each) with their plans
             predicted in one batch (:func:`~patchalign.envs.runner.run_closed_loop_batch`): the
-            same episodes, several times less policy time per episode on a CPU. Needs
+            same episodes (each samples from its own generator, seeded by its env seed, so its
+            plans are those it would get alone up to float rounding), less policy time per
+            episode on a CPU. Needs
             ``workers == 1`` and a predictor that takes a batch (not the oracle).
 
     Returns:
