@@ -4,8 +4,9 @@
 plans of those that replan on a step in one batch (``envs.runner.run_closed_loop_batch``). This
 times the same episodes of one checkpoint at each batch size, alternating the sizes over
 ``--rounds`` in one process (one torch thread), and reports seconds per episode and per
-prediction, the speed-up against batch 1, and the success rate each size gave (the plans are
-draws of the same policy: rates agree within sampling noise, not episode by episode)::
+prediction, the speed-up against batch 1, and the success rate each size gave (each episode samples
+from its own generator, so every size plans the same draws; rates differ only by batched
+floating-point rounding)::
 
     python benchmarks/eval_batching.py --checkpoint runs/mw5/checkpoints/00002000 --task push-wall-v3 \\
         --episodes 10 --max-steps 150 --sizes 1,5,10 --rounds 2 --out benchmarks/results/speed-metaworld-eval-batching/push_wall.json

@@ -59,13 +59,15 @@ def test_calvin_factory_imports_the_policy_stack_before_the_env(tmp_path):
         utils.instantiate = lambda cfg, **kw: seen.append((policy_stack_imported(), kw)) or "env"
         hydra.utils = utils
         omegaconf = types.ModuleType("omegaconf")
-        omegaconf.OmegaConf = types.SimpleNamespace(load=lambda path: types.SimpleNamespace(env={{}}))
+        env_cfg = types.SimpleNamespace(cameras={{"static": {{}}, "gripper": {{}}}})
+        omegaconf.OmegaConf = types.SimpleNamespace(load=lambda path: types.SimpleNamespace(env=env_cfg))
         sys.modules.update({{"hydra": hydra, "hydra.utils": utils, "omegaconf": omegaconf,
                             "calvin_env": types.ModuleType("calvin_env")}})
         from patchalign.envs.calvin.evaluate import CalvinEvalConfig, make_calvin_env
         assert "diffusers" not in sys.modules
         assert make_calvin_env(CalvinEvalConfig(dataset_dir={str(split)!r})) == "env"
         assert seen == [(True, {{"show_gui": False, "use_vr": False, "use_scene_info": True, "use_egl": True}})], seen
+        assert list(env_cfg.cameras) == ["static"]  # only the camera the policy sees is built
         print("ok")
     """))
 

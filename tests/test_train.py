@@ -631,8 +631,9 @@ def test_cli_smoke_end_to_end_resume_and_overrides(tmp_path, capsys):
     assert main(["train", "--resume", str(out), "--max-steps", "22", "--set", "progress=false"]) == 0
     assert json.loads(capsys.readouterr().out)["step"] == 22
     assert os.readlink(root / "last") == "00000022"
-    with pytest.raises(ValueError, match="model.embedding_dim: checkpoint 32 vs given 48"):
-        main(["train", "--preset", "smoke", "--resume", str(out), "--max-steps", "24"])
+    # A resume whose configuration differs is refused with a one-line error (exit 2).
+    assert main(["train", "--preset", "smoke", "--resume", str(out), "--max-steps", "24"]) == 2
+    assert "model.embedding_dim: checkpoint 32 vs given 48" in capsys.readouterr().err
 
 
 @pytest.mark.slow
