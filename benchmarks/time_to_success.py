@@ -28,6 +28,7 @@ import argparse
 import datetime
 import json
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -105,6 +106,20 @@ def run_processes(commands: list[tuple[str, list[str], Path]], jobs: int) -> Non
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONPATH": str(REPO / "src")}
     env.setdefault("MUJOCO_GL", "egl")
     pending, running = list(commands), []
+    # A SIGTERM to this script stops its children too (they would train or evaluate on, unseen).
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    try:
+        _run_pending(pending, running, jobs, env)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        for _, proc, handle, _ in running:
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait()
+            handle.close()
+
+
+def _run_pending(pending: list, running: list, jobs: int, env: dict[str, str]) -> None:
     while pending or running:
         while pending and len(running) < jobs:
             name, argv, log_path = pending.pop(0)
@@ -120,9 +135,6 @@ def run_processes(commands: list[tuple[str, list[str], Path]], jobs: int) -> Non
             handle.close()
             running.remove(item)
             if proc.returncode != 0:
-                for _, other, other_handle, _ in running:
-                    other.terminate()
-                    other_handle.close()
                 raise SystemExit(f"{name} failed (exit {proc.returncode}); see {log_path}")
 
 
