@@ -14,9 +14,6 @@ Needs calvin_env (docs/calvin.md).
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import statistics
 import time
 
@@ -32,6 +29,7 @@ def main() -> None:
     from patchalign.envs.calvin.evaluate import CalvinEvalConfig, initial_states_from_calvin, make_calvin_env
     from patchalign.envs.calvin.experts import make_expert
     from patchalign.envs.calvin.sim import CalvinSim
+    from patchalign.speed.timing import cpu_info, load_average
 
     config = CalvinEvalConfig(dataset_dir=args.dataset_dir)
     state = initial_states_from_calvin(["open_drawer"], 1)["open_drawer"][0]
@@ -52,10 +50,10 @@ def main() -> None:
                 sim.step(expert.act(sim.scene()).calvin_action(), render=render)
             times[name].append((time.perf_counter() - started) / args.steps)
             sim.close()
-        loads.append(os.getloadavg()[0])
+        loads.append(load_average())
     result = {
         "command": "python benchmarks/calvin_sim_step.py " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None),
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": cpu_info(),
         "load_1min": loads,
         "seconds_per_step": {name: statistics.median(v) for name, v in times.items()},
         "rounds": times,

@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from patchalign.atomic import write_json_atomic
-from patchalign.speed.timing import cpu_info
+from patchalign.speed.timing import cpu_info, load_average
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -71,7 +71,7 @@ class LoadSampler:
 
     def _loop(self) -> None:
         while not self._stop.wait(self.period):
-            self.samples.setdefault(self._phase, []).append(round(os.getloadavg()[0], 2))
+            self.samples.setdefault(self._phase, []).append(load_average())
 
     def start(self, phase: str) -> None:
         self._phase = phase
