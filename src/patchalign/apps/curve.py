@@ -3,8 +3,13 @@
     patchalign curve --runs runs/patchalign_s0,runs/baseline_s0 --tasks reach-v3,drawer-close-v3 \\
         --episodes 10 --seeds 0 --steps 500,1000,2000 --max-steps 200 --out runs/curve \\
         [--ceiling runs/ceiling/results.json] [--levels 30,40,50]
+    patchalign curve --benchmark calvin --dataset-dir splits/D --runs runs/pa_s0,runs/base_s0 \\
+        --steps 1000,2000,3000 --out eval/calvin_six    # the paper's six tasks x 25 trials
 
-Every listed step checkpoint (``RUN/checkpoints/<step>``) of every run is evaluated on Meta-World with the same episodes; each evaluation is a normal report
+Every listed step checkpoint (``RUN/checkpoints/<step>``) of every run is evaluated on
+Meta-World (``--tasks``, 10 episodes per task and seed, 200 steps unless given) or on CALVIN
+(the tasks protocol of ``patchalign eval --benchmark calvin``: the paper's six tasks and 25
+trials from CALVIN's sequences unless given) with the same episodes; each evaluation is a normal report
 (``OUT/<run>/<step>/results.json``) and is reused when the command is run again, so an
 interrupted curve resumes. ``OUT/curve.json`` holds, per run, the mean success over tasks and
 seeds at each step and the run's validation curve with the trivial predictors' errors on the
@@ -33,6 +38,11 @@ from patchalign.errors import InvalidInputError, read_json_input
 from patchalign.precision import PRECISION_CHOICES
 
 log = logging.getLogger(__name__)
+
+# Meta-World's curve defaults: shorter than an evaluation's (20 episodes, 500 steps), since a
+# curve evaluates many checkpoints. CALVIN's come from its protocol (CalvinEvalConfig).
+METAWORLD_CURVE_EPISODES = 10
+METAWORLD_CURVE_MAX_STEPS = 200
 
 
 def step_checkpoints(run_dir: Path, steps: list[int] | None) -> dict[int, Path]:
@@ -113,18 +123,50 @@ def format_levels(label: str, reached: dict[str, dict[str, Any] | None]) -> str:
     return f"{label}: " + ", ".join(parts)
 
 
+def evaluate_checkpoint(checkpoint: Path, args: argparse.Namespace, tasks: list[str], seeds: list[int]) -> dict[str, Any]:
+    """One checkpoint's report on ``args.benchmark`` with the curve's episodes (``args.episodes``
+    and ``args.max_steps``: ``None`` takes the benchmark's default)."""
+    if args.benchmark == "calvin":
+        from patchalign.apps.evaluate import calvin_eval_config
+        from patchalign.envs.calvin.evaluate import evaluate_calvin
+        from patchalign.envs.predictors import CheckpointPredictor
+        from patchalign.train.checkpoint import train_config_of
+
+        config = calvin_eval_config(train_config_of(checkpoint), dataset_dir=args.dataset_dir, tasks=tasks,
+                                    episodes=args.episodes, max_steps=args.max_steps,
+                                    instructions_file=args.instructions)
+        predictor = CheckpointPredictor(str(checkpoint), device="cpu", precision=args.precision)
+        return evaluate_calvin(predictor, config, seeds=seeds, checkpoint=str(checkpoint))
+    from patchalign.envs.metaworld.evaluate import evaluate_metaworld
+
+    return evaluate_metaworld(
+        checkpoint, tasks=tasks, episodes=args.episodes, seeds=seeds, replan_every=None,
+        workers=args.workers, videos=0, video_dir=None, video_format="gif", device="cpu",
+        precision=args.precision, sampler=None, num_inference_steps=None, progress=False,
+        max_steps=args.max_steps, batch_episodes=args.batch_episodes,
+    )
+
+
 def run_curve(args: argparse.Namespace) -> int:
     from patchalign.train.run_metrics import validation_curves
-    from patchalign.envs.metaworld.evaluate import evaluate_metaworld
     from patchalign.envs.report import write_report
 
     runs = [Path(r) for r in args.runs.split(",") if r]
-    tasks = [t for t in args.tasks.split(",") if t]
+    tasks = [t for t in (args.tasks or "").split(",") if t]
+    if args.benchmark == "metaworld" and not tasks:
+        raise InvalidInputError("--tasks is required for Meta-World (e.g. --tasks reach-v3,push-v3)")
+    if args.benchmark == "calvin":
+        from patchalign.envs.calvin.evaluate import validate_dataset_dir
+
+        validate_dataset_dir(args.dataset_dir)  # before any checkpoint is read
     seeds = list(args.seeds)
     steps = args.steps
     levels = list(args.levels or [])
     out = Path(args.out)
-    curve: dict[str, Any] = {"tasks": tasks, "seeds": seeds, "episodes": args.episodes,
+    if args.benchmark == "metaworld":
+        args.episodes = args.episodes or METAWORLD_CURVE_EPISODES
+        args.max_steps = args.max_steps or METAWORLD_CURVE_MAX_STEPS
+    curve: dict[str, Any] = {"benchmark": args.benchmark, "tasks": tasks, "seeds": seeds, "episodes": args.episodes,
                              "max_steps": args.max_steps, "runs": {}}
     if args.ceiling:
         ceiling = read_json_input(args.ceiling, "the --ceiling report")
@@ -133,7 +175,7 @@ def run_curve(args: argparse.Namespace) -> int:
         absent = [t for t in tasks if t not in ceiling["tasks"]]
         if absent:
             raise InvalidInputError(f"the ceiling report {args.ceiling} has no {absent}")
-        curve["ceiling"] = mean_success({"tasks": {t: ceiling["tasks"][t] for t in tasks}})
+        curve["ceiling"] = mean_success({"tasks": {t: ceiling["tasks"][t] for t in tasks or ceiling["tasks"]}})
     for run_dir in runs:
         label = run_label(run_dir)
         validation_curves_of_run = validation_curves(run_dir)
@@ -143,12 +185,7 @@ def run_curve(args: argparse.Namespace) -> int:
             if (report_dir / "results.json").is_file():
                 results = json.loads((report_dir / "results.json").read_text())
             else:
-                results = evaluate_metaworld(
-                    checkpoint, tasks=tasks, episodes=args.episodes, seeds=seeds, replan_every=None,
-                    workers=args.workers, videos=0, video_dir=None, video_format="gif", device="cpu",
-                    precision=args.precision, sampler=None, num_inference_steps=None, progress=False,
-                    max_steps=args.max_steps, batch_episodes=args.batch_episodes,
-                )
+                results = evaluate_checkpoint(checkpoint, args, tasks, seeds)
                 write_report(results, report_dir, title=f"{label}, step {step}")
             points.append({"step": step, "success": mean_success(results),
                            "per_task": {t: sum(v["successes"]) / len(v["successes"]) for t, v in results["tasks"].items()},
@@ -156,6 +193,11 @@ def run_curve(args: argparse.Namespace) -> int:
                            "position_error_cm": value_at_step(validation_curves_of_run.get("model"), step)})
             log.info("%s step %d: success %.2f", label, step, points[-1]["success"])
         validation = {name: {"steps": s, "values": v} for name, (s, v) in validation_curves_of_run.items()}
+        if not curve["tasks"] and points:
+            curve["tasks"] = list(results["tasks"])  # CALVIN's default: the protocol's tasks
+        if curve["episodes"] is None and points:  # CALVIN's defaults, as its reports record them
+            curve["episodes"] = next(iter(results["tasks"].values()))["episodes"]
+            curve["max_steps"] = results.get("meta", {}).get("max_steps")
         curve["runs"][str(run_dir)] = {"label": label, "success": points, "validation_position_error_cm": validation}
         if levels:
             curve["runs"][str(run_dir)]["first_reaching"] = first_reaching(points, levels)
@@ -205,15 +247,21 @@ def plot_curve(curve: dict[str, Any], path: Path) -> None:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("curve", help="Meta-World success of a run's checkpoints against training step",
+    p = subparsers.add_parser("curve", help="Meta-World or CALVIN success of a run's checkpoints against training step",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", required=True, help="comma-separated run folders")
-    p.add_argument("--tasks", required=True, help="comma-separated Meta-World tasks")
-    p.add_argument("--episodes", type=int, default=10, help="episodes per task and seed")
+    p.add_argument("--benchmark", choices=("metaworld", "calvin"), default="metaworld")
+    p.add_argument("--tasks", help="comma-separated tasks (required for Meta-World; CALVIN: default the paper's six)")
+    p.add_argument("--episodes", type=int,
+                   help=f"episodes per task and seed (default: Meta-World {METAWORLD_CURVE_EPISODES}, CALVIN its protocol's 25)")
     p.add_argument("--seeds", type=natural_list, default=[0], help="comma-separated evaluation seeds")
     p.add_argument("--steps", type=natural_list,
                    help="comma-separated checkpoint steps (default: every step checkpoint)")
-    p.add_argument("--max-steps", type=int, default=200, help="episode step limit")
+    p.add_argument("--max-steps", type=int,
+                   help=f"episode step limit (default: Meta-World {METAWORLD_CURVE_MAX_STEPS}, CALVIN 360 per subtask)")
+    p.add_argument("--dataset-dir", help="CALVIN: the data set split folder whose .hydra/merged_config.yaml builds the env")
+    p.add_argument("--instructions", help="CALVIN: JSON {task: instruction} or CALVIN's validation YAML (default: as "
+                   "patchalign eval: calvin_models' validation annotations, then the training store's)")
     p.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
                    help="evaluation precision (default auto: bf16 where the device multiplies it natively, else fp32)")
     p.add_argument("--workers", type=int, default=1)

@@ -47,8 +47,9 @@ def _oracle_train_config(args: argparse.Namespace, default_preset: str = "metawo
     return config.to_dict()
 
 
-def _calvin_instructions(args: argparse.Namespace, train_config: dict[str, Any]) -> dict[str, str]:
-    """CALVIN's validation annotations, overridden by the training store's, overridden by --instructions."""
+def calvin_instructions(train_config: dict[str, Any], instructions_file: str | None = None) -> dict[str, str]:
+    """CALVIN's validation annotations, overridden by the training store's, overridden by
+    ``instructions_file`` (--instructions)."""
     from patchalign.envs.calvin.evaluate import calvin_validation_instructions, first_instructions, load_instructions
 
     instructions = dict(calvin_validation_instructions() or {})
@@ -58,32 +59,46 @@ def _calvin_instructions(args: argparse.Namespace, train_config: dict[str, Any])
         from patchalign.envs.calvin.format import instructions_of_store_tasks
 
         instructions.update(first_instructions(instructions_of_store_tasks(EpisodeStore.open(store))))
-    if args.instructions:
-        instructions.update(load_instructions(args.instructions))
+    if instructions_file:
+        instructions.update(load_instructions(instructions_file))
     return instructions
+
+
+def calvin_eval_config(train_config: dict[str, Any], *, dataset_dir: str | None, tasks: list[str] | None = None,
+                       episodes: int | None = None, max_steps: int | None = None,
+                       instructions_file: str | None = None, chains: bool = False):
+    """The :class:`CalvinEvalConfig` of a policy trained with ``train_config``: the protocol's
+    defaults unless ``tasks``/``episodes``/``max_steps`` are given, the policy's history length
+    and image size, and an instruction for every task (checked for the tasks protocol).
+    ``dataset_dir`` is checked first, before minutes of CALVIN's sequence search."""
+    from patchalign.envs.calvin.evaluate import CalvinEvalConfig, validate_dataset_dir
+
+    validate_dataset_dir(dataset_dir)
+    model = train_config["model"]
+    trials = {"trials_per_task": episodes} if episodes and not chains else {}
+    if max_steps:
+        trials["max_steps"] = max_steps
+    config = CalvinEvalConfig(**({"tasks": tuple(tasks)} if tasks else {}), **trials,
+                              nhist=int(model["num_history"]), image_size=(int(model["image_size"]),) * 2,
+                              instructions=calvin_instructions(train_config, instructions_file), dataset_dir=dataset_dir)
+    if not chains:
+        config.require_instructions(config.task_ids)
+    return config
 
 
 def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path | None, tasks: list[str], seeds: list[int]) -> dict[str, Any]:
     from patchalign.envs.calvin.evaluate import (
-        CalvinEvalConfig,
         evaluate_calvin,
         evaluate_calvin_chains,
         initial_states_from_store,
         validate_dataset_dir,
     )
 
-    validate_dataset_dir(args.dataset_dir)  # before minutes of CALVIN's sequence search
+    validate_dataset_dir(args.dataset_dir)  # before the checkpoint or preset is read
     cfg = train_config_of(folder) if folder is not None else _oracle_train_config(args, default_preset="calvin")
-    model = cfg["model"]
     chains = args.calvin_protocol == "chains"
-    trials = {"trials_per_task": args.episodes} if args.episodes and not chains else {}
-    if args.max_steps:
-        trials["max_steps"] = args.max_steps
-    config = CalvinEvalConfig(**({"tasks": tuple(tasks)} if tasks else {}), **trials,
-                              nhist=int(model["num_history"]), image_size=(int(model["image_size"]),) * 2,
-                              instructions=_calvin_instructions(args, cfg), dataset_dir=args.dataset_dir)
-    if not chains:
-        config.require_instructions(config.task_ids)
+    config = calvin_eval_config(cfg, dataset_dir=args.dataset_dir, tasks=tasks, episodes=args.episodes,
+                                max_steps=args.max_steps, instructions_file=args.instructions, chains=chains)
     if folder is None:
         from patchalign.envs.calvin.oracle import CalvinExpertOracle
         from patchalign.train.config import TrainConfig
