@@ -344,3 +344,55 @@ def test_the_ceiling_solves_the_stand_in_through_the_evaluation(preset):
                               initial_states=states, env_factory=lambda c: sim, oracle_factory=lambda c: KinematicOracle())
     assert {t: v["successes"] for t, v in results["tasks"].items()} == {t: [1.0] for t in tasks}
     assert sim.renders < sim.steps  # images only for the observations a plan reads
+    # Every trial's trace says what the oracle saw: the object held and moved past its rule.
+    records = {t: v["runs"][0]["diagnostics"] for t, v in results["tasks"].items()}
+    assert all(r["phase"] == "success" and r["subtask"] == t for t, rs in records.items() for r in rs)
+    assert all(r["held"] for r in records["lift_red_block_table"])
+    assert min(r["progress"] for r in records["open_drawer"]) >= 12.0  # cm of drawer travel
+    assert min(r["progress"] for r in records["lift_red_block_table"]) >= 5.0  # cm of rise
+    assert min(r["progress"] for r in records["push_red_block_left"]) >= 10.0  # cm along -x
+    assert all(r["final_progress"] == 1.0 for r in records["stack_block"])  # resting on a block
+
+
+def _hold_still(batch):
+    """A policy that commands the gripper's current pose, again and again."""
+    return batch["gripper_history"][:, -1:].repeat(1, 4, 1)
+
+
+def test_failed_trials_are_traced_to_the_phase_they_stopped_in(tmp_path):
+    """Holding still never reaches anything: every task's trials end in "approach" with the
+    start's distance as the closest, nothing moved; stack_block's are lost in its setup lift;
+    the report counts them by phase."""
+    from patchalign.envs.calvin.evaluate import CalvinEvalConfig, evaluate_calvin
+    from patchalign.envs.calvin.trace import PHASES
+    from patchalign.envs.report import write_report
+
+    tasks = ("open_drawer", "move_slider_left", "rotate_red_block_left", "stack_block")
+    state = start_state()
+    states = {t: [state] for t in tasks}
+    states["stack_block"] = [state.__class__(state.robot_obs, state.scene_obs, ("lift_red_block_table",))]
+    config = CalvinEvalConfig(tasks=tasks, trials_per_task=2, max_steps=30, instructions={t: t for t in (*tasks, "lift_red_block_table")})
+    sim = KinematicCalvin()
+    sim.reset(state)
+    start = sim.scene()
+    results = evaluate_calvin(_hold_still, config, initial_states=states, env_factory=lambda c: sim,
+                              oracle_factory=lambda c: KinematicOracle())
+    assert results["meta"]["phases"] == list(PHASES)
+    records = {t: v["runs"][0]["diagnostics"] for t, v in results["tasks"].items()}
+    want_distance = {"open_drawer": start.handles["drawer"], "move_slider_left": start.handles["slider"],
+                     "rotate_red_block_left": start.blocks["red"].position}
+    for task, target in want_distance.items():
+        distance = 100 * float(np.linalg.norm(start.tcp_position - target))
+        assert distance > 5.0
+        for record in records[task]:
+            assert (record["phase"], record["subtask"], record["held"], record["steps"]) == ("approach", task, False, 30)
+            assert record["closest_cm"] == pytest.approx(distance, abs=0.05)
+            assert abs(record["progress"]) < 0.01
+    for record in records["stack_block"]:
+        assert (record["phase"], record["subtask"], record["setup_phase"]) == ("setup", "lift_red_block_table", "approach")
+    assert results["tasks"]["stack_block"]["setup_failures"] == [2]
+    write_report(results, tmp_path, title="hold still")
+    table = (tmp_path / "results.md").read_text().split("Failed episodes by the phase they ended in:")[1]
+    assert "| task | failed | setup | approach | grasp | contact | move | release |" in table
+    assert "| open_drawer | 2 | 0 | 2 | 0 | 0 | 0 | 0 |" in table
+    assert "| stack_block | 2 | 2 | 0 | 0 | 0 | 0 | 0 |" in table

@@ -14,7 +14,8 @@ Input (what the RLBench, CALVIN and Meta-World evaluations produce)::
 ``successes`` are per-seed success rates in [0, 1], one per entry of
 ``seeds``. A task may carry per-episode detail in ``runs`` (Meta-World: one run per seed, with
 ``diagnostics``, one record per episode saying the phase it ended in, see
-:mod:`patchalign.envs.metaworld.phases`); the markdown then counts the failed episodes by the
+:mod:`patchalign.envs.metaworld.phases`; CALVIN: one record per trial, :mod:`patchalign.envs.calvin.trace`,
+with its phases in order in ``meta.phases``); the markdown then counts the failed episodes by the
 phase they ended in. Everything else in a task's entry is kept as it is and not needed. The aggregation follows the paper's tables (method spec §7): the
 score of a task is its mean over seeds, the headline number is the mean over
 tasks, and the ± is the population standard deviation over seeds (ddof = 0:
@@ -142,7 +143,7 @@ def render_markdown(results: Mapping[str, Any], *, title: str) -> str:
     episodes = {s.episodes for s in agg.tasks if s.episodes is not None}
     if episodes:
         lines += ["", f"Episodes per task and seed: {', '.join(str(e) for e in sorted(episodes))}."]
-    lines += _ending_phase_lines(results["tasks"])
+    lines += _ending_phase_lines(results["tasks"], (results.get("meta") or {}).get("phases"))
     return "\n".join(lines) + "\n"
 
 
@@ -154,21 +155,25 @@ def _episode_records(entry: Any) -> list[Mapping[str, Any]]:
             if isinstance(d, Mapping) and "phase" in d]
 
 
-def _ending_phase_lines(tasks: Mapping[str, Any]) -> list[str]:
+def _ending_phase_lines(tasks: Mapping[str, Any], phases: list[str] | None = None) -> list[str]:
     """A table of the failed episodes by the phase they ended in, for the tasks whose episodes
-    have records (none for reports without them)."""
+    have records (none for reports without them). ``phases``: the benchmark's phases in order
+    of progress (``meta.phases``; default Meta-World's)."""
     records = {task: _episode_records(entry) for task, entry in tasks.items()}
     if not any(records.values()):
         return []
-    from patchalign.envs.metaworld.phases import PHASES, count_endings
+    where = ""
+    if phases is None:
+        from patchalign.envs.metaworld.phases import PHASES as phases
 
-    failed = [p for p in PHASES if p != "success"]
-    lines = ["", "Failed episodes by the phase they ended in (`patchalign failures` has the details):", "",
+        where = " (`patchalign failures` has the details)"
+    failed = [p for p in phases if p != "success"]
+    lines = ["", f"Failed episodes by the phase they ended in{where}:", "",
              "| task | failed | " + " | ".join(failed) + " |", "|---|" + "---:|" * (len(failed) + 1)]
     for task, rows in records.items():
         if rows:
-            counts = count_endings(rows)
-            lines.append(f"| {task} | {sum(counts[p] for p in failed)} | " + " | ".join(str(counts[p]) for p in failed) + " |")
+            counts = {p: sum(1 for r in rows if r["phase"] == p) for p in failed}
+            lines.append(f"| {task} | {sum(counts.values())} | " + " | ".join(str(counts[p]) for p in failed) + " |")
     return lines
 
 

@@ -312,6 +312,7 @@ class SubtaskOutcome:
     task: str
     success: bool
     steps: int
+    trace: dict[str, Any] | None = None  # :meth:`.trace.SubtaskTrace.summary`, where the scene is readable
 
 
 def _reset(env: Any, state: InitialState) -> Any:
@@ -348,6 +349,7 @@ def run_chain(
         one outcome per subtask attempted (the last one failed unless all succeeded).
     """
     from patchalign.envs.calvin.sim import as_sim
+    from patchalign.envs.calvin.trace import start_trace
 
     sim = as_sim(env, config.static_camera)
     obs = sim.reset(state)
@@ -362,10 +364,13 @@ def run_chain(
         if callable(bind):
             bind(sim, oracle, task, start_info)
         instruction = config.instructions[task]
+        trace = start_trace(task, sim)
 
         def step(pose: np.ndarray, images: bool) -> StepOutcome:
             nonlocal obs
             obs, info = sim.step(pose_to_calvin_action(pose, gripper_threshold=config.gripper_threshold), render=images)
+            if trace is not None:
+                trace.update(sim.scene())
             solved = task in oracle.get_task_info_for_set(start_info, info, {task})
             return StepOutcome(calvin_observation(obs, camera, instruction, task, images=images), success=solved)
 
@@ -373,7 +378,8 @@ def run_chain(
             obs = sim.render()
         result = run_closed_loop(policy, step, calvin_observation(obs, camera, instruction, task),
                                  max_steps=config.max_steps)
-        outcomes.append(SubtaskOutcome(task, result.success, result.steps))
+        outcomes.append(SubtaskOutcome(task, result.success, result.steps,
+                                       None if trace is None else trace.summary(result.success)))
         if not result.success:
             break
     return outcomes
@@ -459,7 +465,7 @@ def evaluate_calvin(
     env, oracle = _build(config, env_factory, oracle_factory)
     tasks: dict[str, dict[str, Any]] = {
         t: {"successes": [], "episodes": config.trials_per_task, "label": task_ids[t], "steps": [], "setup_failures": [],
-            "setup": sorted({" -> ".join(s.setup) for s in initial_states[t] if s.setup})}
+            "setup": sorted({" -> ".join(s.setup) for s in initial_states[t] if s.setup}), "runs": []}
         for t in task_ids
     }
     try:
@@ -467,25 +473,40 @@ def evaluate_calvin(
             for task in task_ids:
                 _seed_everything(seed)
                 states = initial_states[task]
-                wins, setup_failures, steps = 0, 0, []
+                wins, setup_failures, steps, diagnostics = 0, 0, [], []
                 for trial in range(config.trials_per_task):
                     state = states[trial % len(states)]
                     outcomes = run_chain(env, oracle, predictor, config, state, (*state.setup, task))
                     success = len(outcomes) == len(state.setup) + 1 and outcomes[-1].success
+                    lost_in_setup = len(outcomes) <= len(state.setup) and not outcomes[-1].success
                     wins += int(success)
-                    setup_failures += int(len(outcomes) <= len(state.setup) and not outcomes[-1].success)
+                    setup_failures += int(lost_in_setup)
                     steps.append(outcomes[-1].steps if outcomes[-1].task == task else 0)
+                    diagnostics.append(_trial_record(trial, outcomes[-1], lost_in_setup))
                     logger.info("%s seed %s trial %d: %s", task, seed, trial,
                                 "success" if success else f"failure in {outcomes[-1].task} after {outcomes[-1].steps} steps")
                 tasks[task]["successes"].append(wins / config.trials_per_task)
                 tasks[task]["setup_failures"].append(setup_failures)
                 tasks[task]["steps"].append(steps)
+                tasks[task]["runs"].append({"seed": int(seed), "diagnostics": diagnostics})
                 logger.info("%s seed %s: %d/%d successes (%d lost in setup)", task, seed, wins, config.trials_per_task, setup_failures)
     finally:
         _close(env)
-    return _results(config, checkpoint, seeds, tasks,
+    from patchalign.envs.calvin.trace import PHASES
+
+    return _results(config, checkpoint, seeds, tasks, phases=list(PHASES),
                     protocol="tasks: trajectory mode, one env step per predicted pose; setup subtasks first where "
                              "a task's precondition is not an initial condition")
+
+
+def _trial_record(trial: int, last: SubtaskOutcome, lost_in_setup: bool) -> dict[str, Any]:
+    """One trial's line of the report: the subtask it ended in, its steps and that subtask's
+    trace (:mod:`.trace`); phase ``"setup"`` when it was lost before the task began, ``None``
+    where the scene could not be read."""
+    record: dict[str, Any] = {"trial": trial, "subtask": last.task, "steps": last.steps}
+    if last.trace is None:
+        return {**record, "phase": "setup"} if lost_in_setup else record
+    return {**record, **last.trace, **({"phase": "setup", "setup_phase": last.trace["phase"]} if lost_in_setup else {})}
 
 
 def evaluate_calvin_chains(
