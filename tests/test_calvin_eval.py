@@ -410,3 +410,22 @@ def test_initial_states_from_a_converted_store(tmp_path):
     assert [s.robot_obs[0] for s in states["stack_block"]] == [0.2]
     with pytest.raises(ValueError, match="push_red_block_left"):
         initial_states_from_store(store, ["push block"], per_task=1)
+
+
+def test_calvin_eval_config_of_a_checkpoint_takes_the_protocol_and_the_overrides(tmp_path):
+    """The policy's history and image size, the paper's protocol by default, and the CLI's
+    trials, step limit and --replan-every (poses executed per plan) when given."""
+    from patchalign.apps.evaluate import calvin_eval_config
+
+    (tmp_path / ".hydra").mkdir()
+    (tmp_path / ".hydra" / "merged_config.yaml").write_text("env: {}\n")
+    (tmp_path / "i.json").write_text(json.dumps({t: t for t in CalvinEvalConfig().task_ids}))
+    train_config = {"model": {"num_history": 2, "image_size": 96}, "data": {}}
+    default = calvin_eval_config(train_config, dataset_dir=str(tmp_path), instructions_file=str(tmp_path / "i.json"))
+    assert (default.trials_per_task, default.max_steps, default.execute_steps) == (25, 360, None)
+    assert (default.nhist, default.image_size) == (2, (96, 96))
+    given = calvin_eval_config(train_config, dataset_dir=str(tmp_path), tasks=["open_drawer"], episodes=3,
+                               max_steps=50, execute_steps=10, instructions_file=str(tmp_path / "i.json"))
+    assert (list(given.task_ids), given.trials_per_task, given.max_steps, given.execute_steps) == (["open_drawer"], 3, 50, 10)
+    with pytest.raises(ValueError, match="data set split"):
+        calvin_eval_config(train_config, dataset_dir=None)

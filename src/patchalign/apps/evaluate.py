@@ -65,10 +65,11 @@ def calvin_instructions(train_config: dict[str, Any], instructions_file: str | N
 
 
 def calvin_eval_config(train_config: dict[str, Any], *, dataset_dir: str | None, tasks: list[str] | None = None,
-                       episodes: int | None = None, max_steps: int | None = None,
+                       episodes: int | None = None, max_steps: int | None = None, execute_steps: int | None = None,
                        instructions_file: str | None = None, chains: bool = False):
     """The :class:`CalvinEvalConfig` of a policy trained with ``train_config``: the protocol's
-    defaults unless ``tasks``/``episodes``/``max_steps`` are given, the policy's history length
+    defaults unless ``tasks``/``episodes``/``max_steps``/``execute_steps`` are given (the
+    last: poses of each plan executed before the next, default all), the policy's history length
     and image size, and an instruction for every task (checked for the tasks protocol).
     ``dataset_dir`` is checked first, before minutes of CALVIN's sequence search."""
     from patchalign.envs.calvin.evaluate import CalvinEvalConfig, validate_dataset_dir
@@ -78,6 +79,8 @@ def calvin_eval_config(train_config: dict[str, Any], *, dataset_dir: str | None,
     trials = {"trials_per_task": episodes} if episodes and not chains else {}
     if max_steps:
         trials["max_steps"] = max_steps
+    if execute_steps:
+        trials["execute_steps"] = execute_steps
     config = CalvinEvalConfig(**({"tasks": tuple(tasks)} if tasks else {}), **trials,
                               nhist=int(model["num_history"]), image_size=(int(model["image_size"]),) * 2,
                               instructions=calvin_instructions(train_config, instructions_file), dataset_dir=dataset_dir)
@@ -98,7 +101,8 @@ def _evaluate_calvin_cli(args: argparse.Namespace, folder: Path | None, tasks: l
     cfg = train_config_of(folder) if folder is not None else _oracle_train_config(args, default_preset="calvin")
     chains = args.calvin_protocol == "chains"
     config = calvin_eval_config(cfg, dataset_dir=args.dataset_dir, tasks=tasks, episodes=args.episodes,
-                                max_steps=args.max_steps, instructions_file=args.instructions, chains=chains)
+                                max_steps=args.max_steps, execute_steps=args.replan_every,
+                                instructions_file=args.instructions, chains=chains)
     if folder is None:
         from patchalign.envs.calvin.oracle import CalvinExpertOracle
         from patchalign.train.config import TrainConfig
@@ -211,7 +215,9 @@ def register(subparsers) -> None:
     p.add_argument("--batch-episodes", type=int, default=METAWORLD_BATCH_EPISODES,
                    help=f"Meta-World: episodes run in lockstep with their plans predicted in one batch (default "
                         f"{METAWORLD_BATCH_EPISODES}; 1 = one at a time; the oracle always runs one at a time)")
-    p.add_argument("--replan-every", type=int, help="env steps between predictions (default: horizon/2)")
+    p.add_argument("--replan-every", type=int,
+                   help="env steps between predictions (default: Meta-World horizon/2; CALVIN the whole plan, one "
+                        "env step per pose; the ceiling replans as often)")
     p.add_argument("--videos", type=int, default=0, help="record this many episodes per task")
     p.add_argument("--videos-of", choices=("first", "failures"), default="first",
                    help="Meta-World: film the first --videos episodes (every step rendered), or the first --videos "
