@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from patchalign.envs.calvin.experts import make_expert
+from patchalign.envs.calvin.experts import EXPERT_TASKS, make_expert
 from patchalign.envs.calvin.scene import SceneState
 
 __all__ = ["HANDLE_GRASP_CM", "MOVED", "PHASES", "REACH_CM", "SubtaskTrace", "start_trace"]
@@ -57,10 +57,6 @@ _FAMILIES = {
 }
 
 
-def _wrap_deg(angle: float) -> float:
-    return float((np.degrees(angle) + 180.0) % 360.0 - 180.0)
-
-
 @dataclass
 class SubtaskTrace:
     """The running record of one subtask (module docstring). Feed it every scene with
@@ -70,18 +66,17 @@ class SubtaskTrace:
     start: SceneState
 
     def __post_init__(self) -> None:
-        expert = make_expert(self.task, self.start)
-        self.family = type(expert).__name__
+        self.expert = make_expert(self.task, self.start)
+        self.family = type(self.expert).__name__
         self.kind, self.unit, self.needs_grasp = _FAMILIES[self.family]
-        self.colour = getattr(expert, "colour", None)
-        self.direction = int(getattr(expert, "direction", 1))
+        self.colour = getattr(self.expert, "colour", None)
+        self.direction = int(getattr(self.expert, "direction", 1))
         self.closest_cm = float("inf")
         self.final_cm = float("nan")
         self.held = False
         self.held_now = False
         self.progress = 0.0
         self.final_progress = 0.0
-        self.steps = 0
         self.update(self.start)
 
     def _object_position(self, scene: SceneState) -> np.ndarray | None:
@@ -102,7 +97,7 @@ class SubtaskTrace:
         if self.family == "PushExpert":
             return 100.0 * self.direction * float(now.position[0] - then.position[0])
         if self.family == "RotateExpert":
-            return self.direction * _wrap_deg(now.yaw - then.yaw)
+            return float(np.degrees(self.expert.turned(scene)))
         # stack: resting on blocks only, out of the hand
         touches = scene.contacts.get(self.colour, frozenset())
         on_block = bool(touches) and all(t in scene.blocks for t in touches)
@@ -110,7 +105,6 @@ class SubtaskTrace:
 
     def update(self, scene: SceneState) -> None:
         """Take the scene after a step."""
-        self.steps += 1
         position = self._object_position(scene)
         if position is not None:
             distance = 100.0 * float(np.linalg.norm(scene.tcp_position - position))
@@ -139,8 +133,12 @@ class SubtaskTrace:
 
     def summary(self, success: bool) -> dict[str, Any]:
         """``{"phase", "closest_cm", "final_cm", "held", "progress", "final_progress", "unit"}``
-        (``progress`` the best over the subtask, ``final_progress`` at its end)."""
-        return {"phase": self.phase(success), "closest_cm": round(self.closest_cm, 2), "final_cm": round(self.final_cm, 2),
+        (``progress`` the best over the subtask, ``final_progress`` at its end; the distances
+        ``None`` when the object was never in the scene, e.g. stack_block with no block held)."""
+        measured = np.isfinite(self.closest_cm)
+        return {"phase": self.phase(success),
+                "closest_cm": round(self.closest_cm, 2) if measured else None,
+                "final_cm": round(self.final_cm, 2) if measured else None,
                 "held": bool(self.held), "progress": round(self.progress, 2),
                 "final_progress": round(self.final_progress, 2), "unit": self.unit}
 
@@ -148,7 +146,10 @@ class SubtaskTrace:
 def start_trace(task: str, sim: Any) -> SubtaskTrace | None:
     """A trace of ``task`` from the current scene of ``sim``, or ``None`` where the simulator
     cannot read its scene (fakes of calvin_env) or the task has no scripted expert."""
-    try:
-        return SubtaskTrace(task, sim.scene())
-    except (NotImplementedError, ValueError):
+    if task not in EXPERT_TASKS:
         return None
+    try:
+        start = sim.scene()
+    except NotImplementedError:
+        return None
+    return SubtaskTrace(task, start)
